@@ -1,0 +1,1 @@
+"""Subcommands of ``grape-yield`` (see :mod:`grape_yield_ros.cli`)."""

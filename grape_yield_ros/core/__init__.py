@@ -1,0 +1,1 @@
+"""The pipeline core: pure numpy / scipy / OpenCV / onnxruntime. No rclpy import here."""

@@ -1,0 +1,67 @@
+"""Image decoding helpers (JPEG / PNG), including a fast reduced-size JPEG decode."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..errors import ConversionError
+
+_REDUCED_FLAGS = {
+    1: cv2.IMREAD_COLOR,
+    2: cv2.IMREAD_REDUCED_COLOR_2,
+    4: cv2.IMREAD_REDUCED_COLOR_4,
+    8: cv2.IMREAD_REDUCED_COLOR_8,
+}
+
+
+def sniff_format(data: bytes) -> str:
+    """'jpeg', 'png' or '' from the magic bytes."""
+    if data[:3] == b"\xff\xd8\xff":
+        return "jpeg"
+    if data[:8] == b"\x89PNG\r\n\x1a\n":
+        return "png"
+    return ""
+
+
+def decode_compressed(data: bytes, reduction: int = 1, *, where: str = "image") -> np.ndarray:
+    """Decode JPEG or PNG bytes to BGR uint8 (H, W, 3).
+
+    ``reduction`` in {1, 2, 4, 8}: for JPEG, libjpeg's DCT-domain scaling gives an
+    image of ceil(W / r) x ceil(H / r) several times faster than a full decode.
+    Raises :class:`ConversionError` on empty or undecodable data.
+    """
+    if reduction not in _REDUCED_FLAGS:
+        raise ConversionError(f"{where}: reduction must be 1, 2, 4 or 8, got {reduction}",
+                              field="reduction", value=reduction)
+    buf = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data.astype(np.uint8).ravel()
+    if buf.size == 0:
+        raise ConversionError(f"{where}: compressed image data is empty", field="data", value=0)
+    img = cv2.imdecode(buf, _REDUCED_FLAGS[reduction])
+    if img is None:
+        raise ConversionError(f"{where}: could not decode {buf.size} bytes as JPEG/PNG "
+                              f"(magic {bytes(buf[:4]).hex()})", field="data", value=buf.size)
+    return img
+
+
+def encode_jpeg(img_bgr: np.ndarray, quality: int = 90) -> bytes:
+    """BGR uint8 -> JPEG bytes."""
+    ok, buf = cv2.imencode(".jpg", img_bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise ConversionError("JPEG encoding failed", field="data", value=img_bgr.shape)
+    return buf.tobytes()
+
+
+def encode_png(img: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:
+        raise ConversionError("PNG encoding failed", field="data", value=img.shape)
+    return buf.tobytes()
+
+
+def reduce_image(img: np.ndarray, reduction: int) -> np.ndarray:
+    """Shrink a colour image by an integer factor with area averaging (size ceil(W/r))."""
+    if reduction == 1:
+        return img
+    h, w = img.shape[:2]
+    return cv2.resize(img, (-(-w // reduction), -(-h // reduction)), interpolation=cv2.INTER_AREA)

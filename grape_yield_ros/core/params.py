@@ -1,0 +1,257 @@
+"""One parameter schema for every tunable of every stage.
+
+Each stage's parameters are a frozen dataclass whose fields are declared once with
+:func:`param` (type from the annotation, default, description, allowed range or
+choices). The CLI (``--params-file``) and the ROS nodes (``declare_parameter``) both
+read this schema; a bad value is refused with a :class:`ParameterError` that names
+the parameter, the value and what is allowed. Defaults are the paper's values
+(Parr, Legg & Alam), cited per field.
+
+Parameter names are ``section.field`` (for example ``depth_filter.confidence_threshold``),
+which is also how they appear in a ROS ``--params-file``::
+
+    /**:
+      ros__parameters:
+        depth_filter:
+          confidence_threshold: 0.5
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field, fields
+from typing import Any, ClassVar, get_type_hints
+
+from ..errors import ParameterError
+
+
+def param(default, description: str, *, lo: float | None = None, hi: float | None = None,
+          choices: tuple | None = None, unit: str = ""):
+    """Declare one parameter: default, description, inclusive range ``[lo, hi]`` or ``choices``."""
+    return field(default=default, metadata={"description": description, "lo": lo, "hi": hi,
+                                            "choices": choices, "unit": unit})
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    name: str
+    type: type
+    default: Any
+    description: str
+    lo: float | None
+    hi: float | None
+    choices: tuple | None
+    unit: str
+
+    def allowed(self) -> str:
+        if self.choices is not None:
+            return "one of " + ", ".join(repr(c) for c in self.choices)
+        if self.type is bool:
+            return "true or false"
+        lo = "-inf" if self.lo is None else repr(self.lo)
+        hi = "inf" if self.hi is None else repr(self.hi)
+        return f"{self.type.__name__} in [{lo}, {hi}]"
+
+    def coerce(self, value):
+        """Return ``value`` converted to this parameter's type, or raise ParameterError."""
+        t = self.type
+        v = value
+        if t is bool:
+            if not isinstance(v, bool):
+                raise ParameterError(self.name, value, self.allowed())
+        elif t is int:
+            if isinstance(v, bool) or not isinstance(v, int):
+                if isinstance(v, float) and v.is_integer():
+                    v = int(v)
+                else:
+                    raise ParameterError(self.name, value, self.allowed())
+        elif t is float:
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ParameterError(self.name, value, self.allowed())
+            v = float(v)
+            if math.isnan(v):
+                raise ParameterError(self.name, value, self.allowed())
+        elif t is str:
+            if not isinstance(v, str):
+                raise ParameterError(self.name, value, self.allowed())
+        if self.choices is not None and v not in self.choices:
+            raise ParameterError(self.name, value, self.allowed())
+        if t in (int, float):
+            if (self.lo is not None and v < self.lo) or (self.hi is not None and v > self.hi):
+                raise ParameterError(self.name, value, self.allowed())
+        return v
+
+
+class StageParams:
+    """Base of the per-stage frozen dataclasses; validates every field on creation."""
+
+    SECTION: ClassVar[str] = ""
+
+    def __post_init__(self):
+        for spec in self.specs():
+            object.__setattr__(self, spec.name.split(".", 1)[1], spec.coerce(getattr(self, spec.name.split(".", 1)[1])))
+
+    @classmethod
+    def specs(cls) -> list[ParamSpec]:
+        hints = get_type_hints(cls)
+        out = []
+        for f in fields(cls):  # type: ignore[arg-type]
+            md = f.metadata
+            if "description" not in md:
+                continue
+            out.append(ParamSpec(f"{cls.SECTION}.{f.name}", hints[f.name], f.default, md["description"],
+                                 md["lo"], md["hi"], md["choices"], md["unit"]))
+        return out
+
+
+# --------------------------------------------------------------------------- stages
+
+
+@dataclass(frozen=True)
+class IngestParams(StageParams):
+    SECTION: ClassVar[str] = "ingest"
+    pair_tolerance_ms: float = param(20.0, "largest colour/depth stamp difference paired as one frame",
+                                     lo=0.0, hi=10000.0, unit="ms")
+
+
+@dataclass(frozen=True)
+class RegistrationParams(StageParams):
+    SECTION: ClassVar[str] = "registration"
+    apply_distortion: bool = param(True, "apply the CameraInfo lens distortion when projecting "
+                                         "(the paper ignored it; Azure Kinect needs it)")
+    reverse_search_px: int = param(2, "colour->depth reverse mapping: search radius in depth pixels "
+                                      "around the first guess for the nearest registered pixel", lo=0, hi=20)
+
+
+@dataclass(frozen=True)
+class DepthFilterParams(StageParams):
+    SECTION: ClassVar[str] = "depth_filter"
+    confidence_threshold: float = param(0.5, "drop depth pixels whose confidence is below this (paper s.3: 50%)",
+                                        lo=0.0, hi=1.0)
+    max_depth_m: float = param(0.0, "drop depth beyond this range; 0 keeps all (paper s.4.1.1 used 0.3 m for lab scans)",
+                               lo=0.0, hi=20.0, unit="m")
+
+
+@dataclass(frozen=True)
+class BerryParams(StageParams):
+    SECTION: ClassVar[str] = "berry"
+    prior_radius_mm: float = param(7.0, "berry radius assumed where no size estimate exists yet: the peak "
+                                        "is pushed back along its ray by this (paper eq. 9-10)",
+                                   lo=1.0, hi=30.0, unit="mm")
+
+
+@dataclass(frozen=True)
+class YieldParams(StageParams):
+    SECTION: ClassVar[str] = "yield"
+    berry_density_g_per_ml: float = param(1.08, "berry density used to turn volume into mass", lo=0.5, hi=2.0,
+                                          unit="g/ml")
+
+
+#: Every stage section, in pipeline order. Later stages append theirs here.
+SECTIONS: tuple[type[StageParams], ...] = (
+    IngestParams, RegistrationParams, DepthFilterParams, BerryParams, YieldParams,
+)
+
+
+def all_specs() -> dict[str, ParamSpec]:
+    """``{"section.name": ParamSpec}`` for every parameter of every stage."""
+    return {s.name: s for cls in SECTIONS for s in cls.specs()}
+
+
+@dataclass(frozen=True)
+class PipelineParams:
+    """All stages' parameters; ``params.section_name`` gives that stage's frozen dataclass."""
+
+    sections: dict
+
+    def __getattr__(self, name):
+        try:
+            return self.__dict__["sections"][name]
+        except KeyError:
+            raise AttributeError(name) from None
+
+    @classmethod
+    def defaults(cls) -> "PipelineParams":
+        return cls({c.SECTION: c() for c in SECTIONS})
+
+    @classmethod
+    def from_flat(cls, values: dict[str, Any], base: "PipelineParams | None" = None) -> "PipelineParams":
+        """Build from ``{"section.name": value}``; unknown names are refused."""
+        specs = all_specs()
+        base = base or cls.defaults()
+        per: dict[str, dict[str, Any]] = {}
+        for name, value in values.items():
+            if name not in specs:
+                raise ParameterError(name, value, "a known parameter (see `grape-yield params`)")
+            sec, key = name.split(".", 1)
+            per.setdefault(sec, {})[key] = value
+        secs = dict(base.sections)
+        for c in SECTIONS:
+            if c.SECTION in per:
+                secs[c.SECTION] = dataclasses.replace(secs[c.SECTION], **per[c.SECTION])
+        return cls(secs)
+
+    def to_flat(self) -> dict[str, Any]:
+        out = {}
+        for c in SECTIONS:
+            sec = self.sections[c.SECTION]
+            for spec in c.specs():
+                out[spec.name] = getattr(sec, spec.name.split(".", 1)[1])
+        return out
+
+    def replace(self, **flat) -> "PipelineParams":
+        """``params.replace(**{"peaks.min_persistence_mm": 3.0})``."""
+        return PipelineParams.from_flat(flat, base=self)
+
+
+def flatten(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        name = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(flatten(v, name + "."))
+        else:
+            out[name] = v
+    return out
+
+
+def load_params_file(path, node_name: str | None = None) -> PipelineParams:
+    """Read a ROS 2 ``--params-file`` YAML into :class:`PipelineParams`.
+
+    Entries under ``/**`` (or ``**``) apply to every node; with ``node_name`` the
+    entries under that node's name (with or without leading ``/``) apply on top.
+    Parameters not in the schema (node-local ones such as ``use_sim_time``) are
+    ignored only if their section is not a stage section.
+    """
+    import yaml
+
+    try:
+        with open(path) as fh:
+            doc = yaml.safe_load(fh) or {}
+    except OSError as exc:
+        raise ParameterError("--params-file", str(path), f"a readable file ({exc.strerror})") from exc
+    except yaml.YAMLError as exc:
+        raise ParameterError("--params-file", str(path), f"valid YAML ({exc})") from exc
+    if not isinstance(doc, dict):
+        raise ParameterError("--params-file", str(path), "a mapping of node names to ros__parameters")
+    merged: dict[str, Any] = {}
+    keys = ["/**", "**"] + ([node_name, "/" + node_name.lstrip("/")] if node_name else [])
+    for key in keys:
+        entry = doc.get(key)
+        if isinstance(entry, dict) and isinstance(entry.get("ros__parameters"), dict):
+            merged.update(flatten(entry["ros__parameters"]))
+    section_names = {c.SECTION for c in SECTIONS}
+    stage_values = {k: v for k, v in merged.items() if k.split(".", 1)[0] in section_names}
+    return PipelineParams.from_flat(stage_values)
+
+
+def dump_params_file(params: PipelineParams, node_name: str = "/**") -> str:
+    """The params-file YAML text for ``params`` (nested per section)."""
+    import yaml
+
+    nested: dict[str, dict[str, Any]] = {}
+    for name, value in params.to_flat().items():
+        sec, key = name.split(".", 1)
+        nested.setdefault(sec, {})[key] = value
+    return yaml.safe_dump({node_name: {"ros__parameters": nested}}, sort_keys=False)

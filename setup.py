@@ -1,0 +1,43 @@
+"""grape_yield_ros: an ament_python package that also installs with plain pip."""
+
+from glob import glob
+
+from setuptools import find_packages, setup
+
+package_name = "grape_yield_ros"
+
+# One executable per ROS node (``ros2 run grape_yield_ros NODE``): name -> module:function.
+NODES = {
+    "points_node": "grape_yield_ros.ros.points_node:main",
+}
+
+setup(
+    name=package_name,
+    version="0.1.0",
+    packages=find_packages(include=["grape_yield_ros", "grape_yield_ros.*"]),
+    package_data={"grape_yield_ros": ["models/*.onnx", "config/*.yaml", "config/*.xml"]},
+    data_files=[
+        ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
+        ("share/" + package_name, ["package.xml"]),
+        ("share/" + package_name + "/config", sorted(glob("config/*"))),
+    ],
+    python_requires=">=3.10",
+    install_requires=["numpy", "scipy", "opencv-python-headless", "onnxruntime", "pyyaml", "rosbags", "mcap",
+                      "numba"],
+    extras_require={
+        # Training only: never imported by the runtime. ultralytics is AGPL-3.0.
+        "train": ["torch==2.14.1", "onnx"],
+        # Anchors for `grape-yield bench` (the alternatives a user would otherwise run).
+        "bench": ["mcap-ros2-support"],
+        "test": ["pytest", "mcap-ros2-support"],
+    },
+    zip_safe=True,
+    maintainer="grape_yield_ros developers",
+    maintainer_email="dev@grape-yield-ros.invalid",
+    description="Grape yield estimation from colour + ToF depth, as ROS 2 nodes and an offline bag processor",
+    license="Apache-2.0",
+    entry_points={
+        "console_scripts": ["grape-yield = grape_yield_ros.cli:main"]
+        + [f"{name} = {target}" for name, target in NODES.items()],
+    },
+)
