@@ -1,0 +1,39 @@
+# Two commands do everything on a fresh machine with Python 3.11:
+#   make demo   set up .venv and run the main job on the bundled sample bag
+#   make test   set up .venv and run the test suite
+# Set-up is incremental: it reruns only when its inputs change.
+
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV   := .venv
+PY     := $(VENV)/bin/python
+STAMP  := $(VENV)/.grape-yield-setup
+SAMPLE ?= bags/note10_field.mcap
+DEMO_OUT ?= out/demo
+PYTEST_ARGS ?=
+
+SETUP_INPUTS := setup.py setup.cfg package.xml constraints.txt tools/build_interfaces.py \
+                $(wildcard msg_defs/*/msg/*.msg msg_defs/*/CMakeLists.txt msg_defs/*/package.xml)
+
+.PHONY: setup demo test bench clean
+
+setup: $(STAMP)
+
+$(STAMP): $(SETUP_INPUTS)
+	@echo "== set-up: virtual environment in $(VENV) (python: $(PYTHON))"
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --disable-pip-version-check -q -c constraints.txt -e '.[test]'
+	@echo "== set-up: building the ROS 2 interface packages into $(VENV)"
+	$(PY) tools/build_interfaces.py
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	$(VENV)/bin/grape-yield process $(SAMPLE) -o $(DEMO_OUT)
+
+test: $(STAMP)
+	$(PY) -m pytest -q $(PYTEST_ARGS) test
+
+bench: $(STAMP)
+	$(VENV)/bin/grape-yield bench
+
+clean:
+	rm -rf $(VENV) build install log out .pytest_cache
