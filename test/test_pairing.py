@@ -1,0 +1,77 @@
+"""Streaming nearest-stamp pairing of colour and depth (core.pairing)."""
+
+import numpy as np
+
+from grape_yield_ros.core.pairing import StampPairer
+
+MS = 1_000_000
+
+
+def _run(a_stamps, b_stamps, tol_ms=20, order=None):
+    p = StampPairer(tol_ms * MS)
+    events = [("a", t) for t in a_stamps] + [("b", t) for t in b_stamps]
+    if order is None:
+        events.sort(key=lambda e: e[1])
+    else:
+        events = [events[i] for i in order]
+    pairs = []
+    for s, t in events:
+        pairs += p.push(s, t, t)
+    pairs += p.flush()
+    return [(pa, pb) for pa, _, pb, _ in pairs], p.stats
+
+
+def test_pairs_nearest_within_tolerance_and_counts_unpaired():
+    depth = [i * 200 * MS for i in range(10)]                    # 5 Hz
+    color = [t + 7 * MS for i, t in enumerate(depth) if i != 4]  # colour 7 ms late, one missing
+    color.append(depth[-1] + 100 * MS)                           # a stray colour frame, no partner
+    pairs, stats = _run(depth, color)
+    assert [a for a, _ in pairs] == [t for i, t in enumerate(depth) if i != 4]
+    assert all(b - a == 7 * MS for a, b in pairs)
+    assert (stats.paired, stats.unpaired_a, stats.unpaired_b) == (9, 1, 1)
+
+
+def test_nearest_partner_wins_over_first_candidate():
+    # b at 15 ms is within tolerance of a=0 but a=18 is nearer: it must go to a=18.
+    pairs, stats = _run([0, 18 * MS], [15 * MS])
+    assert pairs == [(18 * MS, 15 * MS)]
+    assert stats.unpaired_a == 1
+
+
+def test_arrival_interleaving_does_not_change_result():
+    rng = np.random.default_rng(0)
+    a = sorted(int(x) for x in rng.integers(0, 5000, 40) * MS)
+    b = sorted(int(x) + int(rng.integers(-15, 15)) * MS for x in a[::2])
+    ref, _ = _run(a, b)
+    # all of a first, then all of b (a stream that lags far behind the other)
+    lagged, _ = _run(a, b, order=list(range(len(a) + len(b))))
+    assert ref == lagged
+    assert all(abs(x - y) <= 20 * MS for x, y in ref)
+
+
+def _mutual_nn_reference(a, b, tol):
+    def nn(x, ys):
+        c = [(abs(y - x), y) for y in ys if abs(y - x) <= tol]
+        return min(c)[1] if c else None
+    return sorted((x, nn(x, b)) for x in a if nn(x, b) is not None and nn(nn(x, b), a) == x)
+
+
+def test_matches_brute_force_mutual_nearest_under_random_interleavings():
+    rng = np.random.default_rng(1)
+    for trial in range(30):
+        a = sorted(set(int(x) * MS for x in rng.integers(0, 3000, 25)))
+        b = sorted(set(int(x) * MS for x in rng.integers(0, 3000, 25)))
+        # random merge that keeps each stream in order (a lagging or leading stream)
+        picks = rng.permutation(["a"] * len(a) + ["b"] * len(b))
+        ia = ib = 0
+        p = StampPairer(20 * MS)
+        got = []
+        for s in picks:
+            if s == "a":
+                got += p.push("a", a[ia], None); ia += 1
+            else:
+                got += p.push("b", b[ib], None); ib += 1
+        got += p.flush()
+        assert sorted((x, y) for x, _, y, _ in got) == _mutual_nn_reference(a, b, 20 * MS), trial
+        assert p.stats.paired + p.stats.unpaired_a == len(a)
+        assert p.stats.paired + p.stats.unpaired_b == len(b)
