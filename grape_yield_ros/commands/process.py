@@ -1,0 +1,88 @@
+"""``grape-yield process BAG... -o OUT``: the whole pipeline offline (contract section 3)."""
+
+from __future__ import annotations
+
+NAME = "process"
+HELP = "run the pipeline over recorded bags: OUT/berries.csv, OUT/summary.json, OUT/output.mcap"
+
+
+def add_arguments(p):
+    p.add_argument("bags", nargs="+", metavar="BAG", help="rosbag2 directory or bare .mcap (note10 or azure_kinect)")
+    p.add_argument("-o", "--out", required=True, metavar="OUT", help="output directory")
+    p.add_argument("--detector", choices=("fused", "yolo", "peaks"), default="fused",
+                   help="fused (default): YOLO + depth peaks; yolo: YOLO snapped to depth; peaks: depth only")
+    p.add_argument("--calibration", metavar="YAML", help="calibration from `calibrate`; wins over the bag's")
+    p.add_argument("--params-file", metavar="YAML", help="ROS --params-file with stage parameters")
+    p.add_argument("--autoencoder", metavar="ONNX", help="peak autoencoder model (default: the shipped one)")
+    p.add_argument("--no-autoencoder", action="store_true", help="switch the peak autoencoder off")
+    p.add_argument("--no-mcap", action="store_true", help="do not write OUT/output.mcap")
+    p.add_argument("--max-frames", type=int, default=0, metavar="N", help="stop after N frames (0: all)")
+
+
+def run(args) -> int:
+    import logging
+    import sys
+    import time
+
+    from .. import __version__
+    from ..bag.outputs import ResultWriter
+    from ..bag.reader import FrameReader
+    from ..core.params import PipelineParams, load_params_file
+    from ..core.pipeline import Pipeline
+    from ..errors import BagError
+    from ..ros.conversions import rosbags_types
+    from ..ros.results import result_messages
+    from .progress import Progress
+
+    log = logging.getLogger("grape-yield.process")
+    params = load_params_file(args.params_file) if args.params_file else PipelineParams.defaults()
+    pipeline = Pipeline(params, detector=args.detector,
+                        autoencoder=False if args.no_autoencoder else args.autoencoder)
+    if pipeline.depth.autoencoder is not None:
+        log.info("peak autoencoder: %s", pipeline.depth.autoencoder.path)
+    else:
+        log.info("peak autoencoder: off")
+    readers = [FrameReader(b, params=params.ingest, calibration=args.calibration) for b in args.bags]
+    total = sum(r.expected_frames or 0 for r in readers) or None
+    if args.max_frames:
+        total = min(total or args.max_frames, args.max_frames)
+    config = {"detector": args.detector, "bags": [str(b) for b in args.bags],
+              "calibration": args.calibration, "params": params.to_flat(),
+              "autoencoder": None if pipeline.depth.autoencoder is None else str(pipeline.depth.autoencoder.path)}
+    types = rosbags_types()
+    writer = ResultWriter(args.out, config=config, versions={"grape_yield_ros": __version__},
+                          mcap=not args.no_mcap)
+    progress = Progress(total, "frames", stream=sys.stderr)
+    error = None
+    index = 0
+    t_start = time.perf_counter()
+    bag_stats = []
+    try:
+        for reader in readers:
+            log.info("%s: profile %s, %s frames expected", reader.path, reader.profile,
+                     reader.expected_frames if reader.expected_frames is not None else "unknown")
+            try:
+                for frame in reader:
+                    if args.max_frames and index >= args.max_frames:
+                        break
+                    frame = frame.replace(index=index)
+                    result = pipeline.process(frame)
+                    messages = [] if args.no_mcap else result_messages(types, result)
+                    writer.add_frame(index, frame.stamp_ns, result.berries, result.figures, messages)
+                    progress.step(f"{result.figures.berry_count} berries")
+                    index += 1
+            except BagError as exc:
+                error = str(exc)
+                log.error("%s (the %d frames before it are kept)", exc, index)
+            bag_stats.append({"bag": str(reader.path), "profile": reader.profile, **dict(reader.stats)})
+            if error or (args.max_frames and index >= args.max_frames):
+                break
+    finally:
+        progress.close()
+        writer.close(error=error, extra={"bags": bag_stats})
+    dt = time.perf_counter() - t_start
+    tot = writer.totals()
+    print(f"{tot['frames']} frames, {tot['berry_count']} berries "
+          f"({tot['mean_berries_per_frame']} per frame), mean radius {tot['mean_radius_mm']} mm, "
+          f"volume {tot['volume_ml']} ml, mass {tot['mass_g']} g in {dt:.1f} s -> {args.out}")
+    return 1 if error else 0

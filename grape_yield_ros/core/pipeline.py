@@ -1,0 +1,98 @@
+"""The pipeline core: one call per frame, no ROS. Driven offline by ``grape-yield process``
+and live by the node graph, so both give the same numbers on the same input.
+
+Stages so far (design.md): depth filter -> persistence peaks -> SDF edge filter ->
+autoencoder -> 3D -> berries (prior radius, paper eq. 9-10) -> yield figures, plus
+the registered, coloured point cloud.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .berries import Berries, YieldFigures, yield_figures
+from .depth_berries import DepthBerryDetector, DepthPeaks, berries_from_peaks
+from .params import PipelineParams
+from .registration import Registration
+from .types import Calibration, Frame
+
+DETECTORS = ("fused", "yolo", "peaks")
+
+
+@dataclass
+class FrameResult:
+    """Everything one frame produced. ``cloud``: (points (N,3) float32 depth frame, colours (N,3) BGR)."""
+
+    frame: Frame
+    peaks: DepthPeaks
+    berries: Berries
+    figures: YieldFigures
+    cloud: tuple[np.ndarray, np.ndarray] | None = None
+    timings_ms: dict = field(default_factory=dict)
+
+
+def cloud_reduction(frame: Frame, configured: int) -> int:
+    """The JPEG decode reduction for colouring the cloud: ``configured``, or with 0 the largest of
+    1, 2, 4, 8 that keeps the colour image at least as wide as the depth image."""
+    if configured:
+        return configured
+    w_color, w_depth = frame.calibration.color.width, frame.depth_m.shape[1]
+    return max([r for r in (1, 2, 4, 8) if w_color / r >= w_depth] or [1])
+
+
+class Pipeline:
+    """Runs the enabled stages on frames.
+
+    ``detector``: ``"peaks"`` (depth only) is what exists today; ``"yolo"`` and
+    ``"fused"`` need the YOLO stage and are refused until it exists.
+    ``autoencoder``: path to the peak autoencoder ONNX, ``None`` for the configured or
+    shipped one, ``False`` to switch it off. ``cloud``: also build the coloured cloud.
+    """
+
+    def __init__(self, params: PipelineParams | None = None, detector: str = "peaks",
+                 autoencoder=None, cloud: bool = True):
+        from ..errors import GrapeYieldError
+
+        if detector not in DETECTORS:
+            raise GrapeYieldError(f"detector {detector!r} is not one of {DETECTORS}")
+        if detector != "peaks":
+            raise GrapeYieldError(f"detector {detector!r} needs the YOLO stage, which this version does not "
+                                  f"have yet; use --detector peaks")
+        self.params = params or PipelineParams.defaults()
+        self.detector = detector
+        self.depth = DepthBerryDetector(self.params, model_path=autoencoder)
+        self.cloud = cloud
+        self._registrations: dict[int, tuple[Calibration, Registration]] = {}
+
+    def registration(self, calib: Calibration) -> Registration:
+        """The (cached) Registration for a calibration."""
+        key = id(calib)
+        hit = self._registrations.get(key)
+        if hit is None or hit[0] is not calib:
+            if len(self._registrations) > 8:
+                self._registrations.clear()
+            hit = (calib, Registration(calib, self.params.registration))
+            self._registrations[key] = hit
+        return hit[1]
+
+    def process(self, frame: Frame) -> FrameResult:
+        t0 = time.perf_counter()
+        peaks = self.depth.detect(frame)
+        berries = berries_from_peaks(peaks, self.params.berry.prior_radius_mm / 1000.0)
+        figures = yield_figures(berries, self.params.sections["yield"].berry_density_g_per_ml)
+        t1 = time.perf_counter()
+        cloud = None
+        if self.cloud and (frame.color is not None or frame.color_compressed is not None):
+            reg = self.registration(frame.calibration)
+            img = frame.color_image(cloud_reduction(frame, self.params.registration.cloud_color_reduction))
+            # z-buffer at the depth image's width (the paper's 640x480 colour grid): one point per cell.
+            dh, dw = peaks.filtered_depth.shape
+            zsize = (dw, max(1, round(dw * img.shape[0] / img.shape[1])))
+            pts, cols, _ = reg.colored_cloud(peaks.filtered_depth, img, zbuffer_size=zsize)
+            cloud = (pts, cols)
+        t2 = time.perf_counter()
+        timings = {**peaks.timings_ms, "depth_stage": 1e3 * (t1 - t0), "cloud": 1e3 * (t2 - t1)}
+        return FrameResult(frame, peaks, berries, figures, cloud, timings)

@@ -1,0 +1,88 @@
+"""`grape-yield process --detector peaks` end to end on tiny hand-made bags."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from grape_yield_ros.cli import main
+from synthbag import write_note10_bag
+
+
+@pytest.fixture(scope="module")
+def note10_bag(tmp_path_factory):
+    p = tmp_path_factory.mktemp("bag") / "grid.mcap"
+    calib, centres, r = write_note10_bag(p, frames=3)
+    return p, centres, r
+
+
+def _rows(out):
+    with open(out / "berries.csv") as fh:
+        return list(csv.DictReader(fh))
+
+
+def test_process_peaks_finds_every_sphere_and_writes_contract_outputs(note10_bag, tmp_path):
+    bag, centres, r = note10_bag
+    out = tmp_path / "out"
+    assert main(["process", str(bag), "-o", str(out), "--detector", "peaks", "--no-autoencoder"]) == 0
+    rows = _rows(out)
+    assert list(rows[0].keys()) == ["frame", "stamp_ns", "berry_id", "x_m", "y_m", "z_m", "radius_mm",
+                                    "radius_rgb_mm", "u", "v", "score", "source"]
+    summary = json.loads((out / "summary.json").read_text())
+    assert [f["frame"] for f in summary["frames"]] == [0, 1, 2]
+    # Every sphere is found once. Its centre is within half a radius: 16UC1 millimetre depth makes the
+    # apex a plateau ~2.5 mm wide, and the peak is the plateau's nearest-z pixel, not the ray's tangent point.
+    for f in range(3):
+        got = np.array([[float(x[k]) for k in ("x_m", "y_m", "z_m")] for x in rows if int(x["frame"]) == f])
+        assert summary["frames"][f]["berry_count"] == len(got)
+        d = np.linalg.norm(got[:, None, :] - centres[None, :, :], axis=2)
+        assert len(got) == len(centres)
+        assert d.min(axis=0).max() < 0.6 * r, "a berry was missed or misplaced by more than 0.6 radius"
+        assert len(set(d.argmin(axis=1))) == len(centres), "two detections on one berry"
+    assert all(x["source"] == "peak" and x["radius_rgb_mm"] == "" for x in rows)
+    assert summary["totals"]["frames"] == 3 and "config" in summary and "versions" in summary
+
+
+def test_output_mcap_decodes_with_independent_reader(note10_bag, tmp_path):
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    bag, _, _ = note10_bag
+    out = tmp_path / "out"
+    assert main(["process", str(bag), "-o", str(out), "--detector", "peaks", "--no-autoencoder"]) == 0
+    topics = {}
+    with open(out / "output.mcap", "rb") as fh:
+        for schema, channel, message, decoded in make_reader(fh, decoder_factories=[DecoderFactory()]) \
+                .iter_decoded_messages():
+            topics.setdefault(channel.topic, []).append(decoded)
+    assert set(topics) >= {"/grape/depth/filtered", "/grape/points", "/grape/peaks", "/grape/berries",
+                           "/grape/berries/markers", "/grape/yield"}
+    assert all(len(v) == 3 for v in topics.values())
+    counts = [m.berry_count for m in topics["/grape/yield"]]
+    assert counts == [len(m.berries) for m in topics["/grape/berries"]]
+    assert topics["/grape/depth/filtered"][0].encoding == "32FC1"
+    assert topics["/grape/points"][0].width > 10000
+
+
+def test_truncated_bag_keeps_frames_done_and_fails_clearly(tmp_path):
+    bag = tmp_path / "grid.mcap"
+    write_note10_bag(bag, frames=4)
+    data = bag.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.8)])
+    out = tmp_path / "out"
+    rc = main(["process", str(cut), "-o", str(out), "--detector", "peaks", "--no-autoencoder"])
+    assert rc != 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert "cut.mcap" in summary["error"]
+    assert 1 <= len(summary["frames"]) < 4
+    frames_in_csv = {int(r["frame"]) for r in _rows(out)}
+    assert frames_in_csv == {f["frame"] for f in summary["frames"] if f["berry_count"]}
+    assert not list(out.glob(".*partial"))
+
+
+def test_unknown_detector_refused_clearly(note10_bag, tmp_path, capsys):
+    bag, _, _ = note10_bag
+    rc = main(["process", str(bag), "-o", str(tmp_path / "o"), "--detector", "yolo"])
+    assert rc == 2
