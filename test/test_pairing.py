@@ -49,16 +49,21 @@ def test_arrival_interleaving_does_not_change_result():
     assert all(abs(x - y) <= 20 * MS for x, y in ref)
 
 
-def _mutual_nn_reference(a, b, tol):
-    def nn(x, ys):
-        c = [(abs(y - x), y) for y in ys if abs(y - x) <= tol]
-        return min(c)[1] if c else None
-    return sorted((x, nn(x, b)) for x in a if nn(x, b) is not None and nn(nn(x, b), a) == x)
+def _greedy_reference(a, b, tol):
+    """Brute force: repeatedly take the closest remaining (a, b) within tol (ties: older a, older b)."""
+    edges = sorted((abs(x - y), x, y) for x in a for y in b if abs(x - y) <= tol)
+    ua, ub, out = set(), set(), []
+    for _, x, y in edges:
+        if x not in ua and y not in ub:
+            ua.add(x)
+            ub.add(y)
+            out.append((x, y))
+    return sorted(out)
 
 
-def test_matches_brute_force_mutual_nearest_under_random_interleavings():
+def test_matches_brute_force_greedy_matching_under_random_interleavings():
     rng = np.random.default_rng(1)
-    for trial in range(30):
+    for trial in range(40):
         a = sorted(set(int(x) * MS for x in rng.integers(0, 3000, 25)))
         b = sorted(set(int(x) * MS for x in rng.integers(0, 3000, 25)))
         # random merge that keeps each stream in order (a lagging or leading stream)
@@ -68,10 +73,29 @@ def test_matches_brute_force_mutual_nearest_under_random_interleavings():
         got = []
         for s in picks:
             if s == "a":
-                got += p.push("a", a[ia], None); ia += 1
+                got += p.push("a", a[ia], None)
+                ia += 1
             else:
-                got += p.push("b", b[ib], None); ib += 1
+                got += p.push("b", b[ib], None)
+                ib += 1
         got += p.flush()
-        assert sorted((x, y) for x, _, y, _ in got) == _mutual_nn_reference(a, b, 20 * MS), trial
+        assert [x for x, _, _, _ in got] == sorted(x for x, _, _, _ in got), "pairs out of stamp order"
+        assert sorted((x, y) for x, _, y, _ in got) == _greedy_reference(a, b, 20 * MS), trial
         assert p.stats.paired + p.stats.unpaired_a == len(a)
         assert p.stats.paired + p.stats.unpaired_b == len(b)
+
+
+def test_second_best_partner_is_used_when_the_best_is_taken_and_window_stays_small():
+    p = StampPairer(20)
+    out = []
+    # colour (b) at 0, 33, 66 ...; depth (a) 17 is within 20 of 0 and 33, depth 30 is nearer to 33
+    for kind, s in [("b", 0), ("a", 17), ("b", 33), ("a", 30), ("b", 66), ("a", 66), ("b", 99), ("a", 99),
+                    ("b", 200), ("a", 200)]:
+        out += p.push(kind, s, s)
+        assert len(p.items["a"]) + len(p.items["b"]) <= 6  # a small window, not the whole stream
+    out += p.flush()
+    assert [(x, y) for x, _, y, _ in out] == [(17, 0), (30, 33), (66, 66), (99, 99), (200, 200)]
+    assert p.stats.unpaired_a == 0 and p.stats.unpaired_b == 0
+    q = StampPairer(5)
+    assert q.push("a", 100, "d") == [] and q.push("b", 300, "c") == []
+    assert q.flush() == [] and q.stats.unpaired_a == 1 and q.stats.unpaired_b == 1

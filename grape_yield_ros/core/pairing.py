@@ -1,14 +1,21 @@
 """Streaming pairing of two message streams by nearest header stamp.
 
 Used for colour + depth both offline (bag reader) and live (nodes), so that both
-paths pair the same messages. Items arrive per stream in (roughly) stamp order; a
-pair is emitted as soon as no later arrival could give either side a nearer
-partner. Items left without a partner within the tolerance are counted and dropped.
+paths pair the same messages.
+
+The pairing is the greedy nearest-first matching: over all (a, b) with
+``|t_a - t_b| <= tolerance``, take the closest pair, remove both, repeat (ties: the
+older ``a``, then the older ``b``). Every item is in at most one pair, each pair is as
+close as the others allow, and the result does not depend on how the two streams
+interleave in arrival. It is computed streaming: a candidate pair is committed as
+soon as no message still to come could form a closer pair with either of its items
+(items arrive per stream in stamp order), and pairs are released in stamp order of
+stream ``a``. Items left without a partner are counted and dropped.
 """
 
 from __future__ import annotations
 
-from collections import deque
+import heapq
 from dataclasses import dataclass
 from typing import Any
 
@@ -23,98 +30,97 @@ class PairStats:
 class StampPairer:
     """Pair stream ``a`` with stream ``b`` by nearest stamp within ``tolerance_ns``.
 
-    Two items pair when each is the other's nearest (within the tolerance; ties go to
-    the older item), which does not depend on how the two streams interleave.
-
-    ``push(stream, stamp_ns, item)`` returns the list of pairs ``(stamp_a, item_a,
-    stamp_b, item_b)`` that became final; ``flush()`` returns the rest at end of input.
-    ``max_buffer`` bounds memory when one stream stops (oldest items are then dropped
-    as unpaired).
+    ``push(stream, stamp_ns, item)`` returns the pairs ``(stamp_a, item_a, stamp_b,
+    item_b)`` that became final, in ``stamp_a`` order; ``flush()`` returns the rest at
+    end of input. ``max_buffer`` bounds memory when one stream stops (the oldest items
+    are then decided as if the input had ended).
     """
 
     def __init__(self, tolerance_ns: int, max_buffer: int = 64):
         self.tol = int(tolerance_ns)
         self.max_buffer = int(max_buffer)
-        self.buf = {"a": deque(), "b": deque()}
+        self.items: dict[str, list] = {"a": [], "b": []}  # [stamp, seq, item], stamp order, undecided
         self.watermark = {"a": None, "b": None}
-        self.history = {"a": deque(maxlen=16), "b": deque(maxlen=16)}
         self.stats = PairStats()
+        self._ready: list = []  # heap of committed pairs (stamp_a, seq_a, stamp_b, item_a, item_b)
+        self._seq = 0
 
     def push(self, stream: str, stamp_ns: int, item: Any) -> list[tuple[int, Any, int, Any]]:
-        if stream not in self.buf:
+        if stream not in self.items:
             raise ValueError(f"stream must be 'a' or 'b', got {stream!r}")
-        stamp_ns = int(stamp_ns)
-        self.buf[stream].append((stamp_ns, item))
+        t = int(stamp_ns)
         wm = self.watermark[stream]
-        self.watermark[stream] = stamp_ns if wm is None else max(wm, stamp_ns)
-        out = self._emit(final=False)
-        for s in ("a", "b"):
-            while len(self.buf[s]) > self.max_buffer:
-                self._drop(s, paired=False)
-        return out
+        self.watermark[stream] = t if wm is None else max(wm, t)
+        buf = self.items[stream]
+        # keep stamp order (a late message is inserted at its place)
+        i = len(buf)
+        while i and buf[i - 1][0] > t:
+            i -= 1
+        buf.insert(i, [t, self._seq, item])
+        self._seq += 1
+        final = any(len(b) > self.max_buffer for b in self.items.values())
+        return self._resolve(final)
 
     def flush(self) -> list[tuple[int, Any, int, Any]]:
-        out = self._emit(final=True)
-        for s in ("a", "b"):
-            while self.buf[s]:
-                self.buf[s].popleft()
-                self._count_unpaired(s)
-        return out
+        return self._resolve(final=True)
 
-    def _count_unpaired(self, s: str) -> None:
-        if s == "a":
-            self.stats.unpaired_a += 1
-        else:
-            self.stats.unpaired_b += 1
-
-    def _nearest(self, stream: str, stamp: int):
-        """(distance, stamp) of the item of ``stream`` nearest ``stamp`` within tolerance, or None.
-
-        Looks at buffered items and at recently removed ones, so that the choice is the
-        same whatever order the two streams arrive in. Ties go to the older item.
-        """
-        best = None
-        for t in list(self.history[stream]) + [t for t, _ in self.buf[stream]]:
-            d = abs(t - stamp)
-            if d <= self.tol and (best is None or (d, t) < best):
-                best = (d, t)
-        return best
-
-    def _settled(self, stream: str, stamp: int, dist: int, final: bool) -> bool:
-        """True when no future item of ``stream`` can come nearer to ``stamp`` than ``dist``."""
+    # -- internals -------------------------------------------------------------------------
+    def _future_far(self, stream: str, stamp: int, d: int, final: bool) -> bool:
+        """No future item of ``stream`` can come closer than ``d`` to ``stamp``."""
         wm = self.watermark[stream]
-        return final or (wm is not None and wm >= stamp + dist)
+        return final or (wm is not None and wm - stamp >= d)
 
-    def _drop(self, s: str, paired: bool):
-        t, item = self.buf[s].popleft()
-        self.history[s].append(t)
-        if not paired:
-            self._count_unpaired(s)
-        return t, item
-
-    def _emit(self, final: bool) -> list[tuple[int, Any, int, Any]]:
-        """Emit mutual-nearest pairs (each is the other's nearest within tolerance)."""
-        out = []
-        while self.buf["a"] or self.buf["b"]:
-            heads = [(self.buf[s][0][0], s) for s in ("a", "b") if self.buf[s]]
-            stamp, s = min(heads)  # the globally oldest buffered item
-            other = "b" if s == "a" else "a"
-            nn = self._nearest(other, stamp)
-            if not self._settled(other, stamp, self.tol if nn is None else nn[0], final):
-                break
-            if nn is None or not any(t == nn[1] for t, _ in self.buf[other]):
-                self._drop(s, paired=False)  # no partner, or its nearest is already taken
+    def _resolve(self, final: bool) -> list[tuple[int, Any, int, Any]]:
+        A, B, tol = self.items["a"], self.items["b"], self.tol
+        edges = []
+        j0 = 0
+        for ia, (ta, sa, _) in enumerate(A):
+            while j0 < len(B) and B[j0][0] < ta - tol:
+                j0 += 1
+            j = j0
+            while j < len(B) and B[j][0] <= ta + tol:
+                edges.append((abs(B[j][0] - ta), ta, sa, B[j][0], B[j][1], ia, j))
+                j += 1
+        edges.sort()
+        pairs: dict[int, int] = {}
+        used_b: set[int] = set()
+        blocked_a, blocked_b = set(), set()
+        for d, ta, _, tb, _, ia, ib in edges:
+            if ia in pairs or ib in used_b:
                 continue
-            back = self._nearest(s, nn[1])
-            if not self._settled(s, nn[1], back[0], final):
-                break
-            if back[1] != stamp:
-                self._drop(s, paired=False)  # its nearest partner prefers another item
+            if ia in blocked_a or ib in blocked_b or not (
+                    self._future_far("b", ta, d, final) and self._future_far("a", tb, d, final)):
+                blocked_a.add(ia)  # a closer pair may still take one of them: wait
+                blocked_b.add(ib)
                 continue
-            while self.buf[other][0][0] != nn[1]:
-                self._drop(other, paired=False)  # older items of the other stream: no partner now
-            x = self._drop(s, paired=True)
-            y = self._drop(other, paired=True)
+            pairs[ia] = ib
+            used_b.add(ib)
+        for ia, ib in pairs.items():
+            a, b = A[ia], B[ib]
+            heapq.heappush(self._ready, (a[0], a[1], b[0], a[2], b[2]))
             self.stats.paired += 1
-            out.append((x[0], x[1], y[0], y[1]) if s == "a" else (y[0], y[1], x[0], x[1]))
+        # unpaired: no candidate left now, and none can come
+        open_edges = [(ia, ib) for *_, ia, ib in edges if ia not in pairs and ib not in used_b]
+        has_edge_a = {ia for ia, _ in open_edges}
+        has_edge_b = {ib for _, ib in open_edges}
+        drop_a = {ia for ia, (ta, _, _) in enumerate(A)
+                  if ia not in pairs and ia not in has_edge_a and self._future_far("b", ta, tol + 1, final)}
+        drop_b = {ib for ib, (tb, _, _) in enumerate(B)
+                  if ib not in used_b and ib not in has_edge_b and self._future_far("a", tb, tol + 1, final)}
+        self.stats.unpaired_a += len(drop_a)
+        self.stats.unpaired_b += len(drop_b)
+        self.items["a"] = [x for i, x in enumerate(A) if i not in pairs and i not in drop_a]
+        self.items["b"] = [x for i, x in enumerate(B) if i not in used_b and i not in drop_b]
+        # release committed pairs in stamp-a order, once no earlier pair can still appear
+        horizon = None
+        if not final:
+            pend = [x[0] for x in self.items["a"]]
+            wm = self.watermark["a"]
+            horizon = min(pend) if pend else wm
+            if horizon is None:
+                return []
+        out = []
+        while self._ready and (horizon is None or self._ready[0][0] <= horizon):
+            ta, _, tb, ia, ib = heapq.heappop(self._ready)
+            out.append((ta, ia, tb, ib))
         return out

@@ -43,6 +43,20 @@ def cloud_reduction(frame: Frame, configured: int) -> int:
     return max([r for r in (1, 2, 4, 8) if w_color / r >= w_depth] or [1])
 
 
+def frame_cloud(frame: Frame, depth_m: np.ndarray, reg: Registration, reduction: int = 0
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The frame's coloured cloud from (filtered) depth: (points (N, 3) float32 m, colours (N, 3) BGR).
+
+    Colour is sampled from the image decoded at :func:`cloud_reduction`; the z-buffer is
+    at the depth image's width (the paper's 640x480 colour grid), one point per cell.
+    """
+    img = frame.color_image(cloud_reduction(frame, reduction))
+    dw = depth_m.shape[1]
+    zsize = (dw, max(1, round(dw * img.shape[0] / img.shape[1])))
+    pts, cols, _ = reg.colored_cloud(depth_m, img, zbuffer_size=zsize)
+    return pts, cols
+
+
 class Pipeline:
     """Runs the enabled stages on frames.
 
@@ -86,13 +100,8 @@ class Pipeline:
         t1 = time.perf_counter()
         cloud = None
         if self.cloud and (frame.color is not None or frame.color_compressed is not None):
-            reg = self.registration(frame.calibration)
-            img = frame.color_image(cloud_reduction(frame, self.params.registration.cloud_color_reduction))
-            # z-buffer at the depth image's width (the paper's 640x480 colour grid): one point per cell.
-            dh, dw = peaks.filtered_depth.shape
-            zsize = (dw, max(1, round(dw * img.shape[0] / img.shape[1])))
-            pts, cols, _ = reg.colored_cloud(peaks.filtered_depth, img, zbuffer_size=zsize)
-            cloud = (pts, cols)
+            cloud = frame_cloud(frame, peaks.filtered_depth, self.registration(frame.calibration),
+                                self.params.registration.cloud_color_reduction)
         t2 = time.perf_counter()
         timings = {**peaks.timings_ms, "depth_stage": 1e3 * (t1 - t0), "cloud": 1e3 * (t2 - t1)}
         return FrameResult(frame, peaks, berries, figures, cloud, timings)
