@@ -99,3 +99,13 @@ def test_second_best_partner_is_used_when_the_best_is_taken_and_window_stays_sma
     q = StampPairer(5)
     assert q.push("a", 100, "d") == [] and q.push("b", 300, "c") == []
     assert q.flush() == [] and q.stats.unpaired_a == 1 and q.stats.unpaired_b == 1
+
+
+def test_settle_commits_the_newest_pair_but_keeps_items_still_waiting_for_a_partner():
+    p = StampPairer(20 * MS)
+    assert p.push("a", 0, "d0") == []
+    assert p.push("b", 5 * MS, "c0") == []       # a nearer depth could still come
+    assert p.push("b", 200 * MS, "c1") == []     # its depth has not arrived yet
+    assert [(x, y) for x, _, y, _ in p.settle()] == [(0, 5 * MS)]
+    assert p.stats.unpaired_b == 0 and len(p.items["b"]) == 1
+    assert [(x, y) for x, _, y, _ in p.push("a", 201 * MS, "d1") + p.flush()] == [(201 * MS, 200 * MS)]

@@ -331,6 +331,14 @@ class FrameAssembler:
         self.stats["unpaired_color"] = self.pairer.stats.unpaired_b
         return out
 
+    def settle(self) -> list:
+        """Live input after a quiet spell: commit the pairs buffered now (see StampPairer.settle)."""
+        return self._emit(self.pairer.settle())
+
+    @property
+    def pending(self) -> bool:
+        return bool(self.waiting or self.pairer.items["a"] or self.pairer.items["b"])
+
     def _aux_take(self, kind: str, stamp: int, topic: str):
         """Pop the confidence/IR image nearest ``stamp`` within 1 ms (older ones are dropped)."""
         if not topic or not self.expect_aux.get(kind, True):

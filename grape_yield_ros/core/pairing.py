@@ -64,13 +64,19 @@ class StampPairer:
     def flush(self) -> list[tuple[int, Any, int, Any]]:
         return self._resolve(final=True)
 
+    def settle(self) -> list[tuple[int, Any, int, Any]]:
+        """Commit the pairs the buffered items allow now, as if no closer item will come,
+        but keep unmatched items (their partner may still arrive). For live input, after
+        a quiet spell: without it the newest pair waits for the next frame."""
+        return self._resolve(final=False, settle=True)
+
     # -- internals -------------------------------------------------------------------------
     def _future_far(self, stream: str, stamp: int, d: int, final: bool) -> bool:
         """No future item of ``stream`` can come closer than ``d`` to ``stamp``."""
         wm = self.watermark[stream]
         return final or (wm is not None and wm - stamp >= d)
 
-    def _resolve(self, final: bool) -> list[tuple[int, Any, int, Any]]:
+    def _resolve(self, final: bool, settle: bool = False) -> list[tuple[int, Any, int, Any]]:
         A, B, tol = self.items["a"], self.items["b"], self.tol
         edges = []
         j0 = 0
@@ -89,7 +95,7 @@ class StampPairer:
             if ia in pairs or ib in used_b:
                 continue
             if ia in blocked_a or ib in blocked_b or not (
-                    self._future_far("b", ta, d, final) and self._future_far("a", tb, d, final)):
+                    self._future_far("b", ta, d, final or settle) and self._future_far("a", tb, d, final or settle)):
                 blocked_a.add(ia)  # a closer pair may still take one of them: wait
                 blocked_b.add(ib)
                 continue
@@ -113,7 +119,7 @@ class StampPairer:
         self.items["b"] = [x for i, x in enumerate(B) if i not in used_b and i not in drop_b]
         # release committed pairs in stamp-a order, once no earlier pair can still appear
         horizon = None
-        if not final:
+        if not (final or settle):
             pend = [x[0] for x in self.items["a"]]
             wm = self.watermark["a"]
             horizon = min(pend) if pend else wm

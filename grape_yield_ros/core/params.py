@@ -113,6 +113,9 @@ class IngestParams(StageParams):
     SECTION: ClassVar[str] = "ingest"
     pair_tolerance_ms: float = param(20.0, "largest colour/depth stamp difference paired as one frame",
                                      lo=0.0, hi=10000.0, unit="ms")
+    live_settle_ms: float = param(30.0, "live nodes: commit the newest colour/depth pair once no message has "
+                                        "arrived for this long, instead of waiting for the next frame to rule out "
+                                        "a nearer partner; 0 = wait", lo=0.0, hi=10000.0, unit="ms")
 
 
 @dataclass(frozen=True)
@@ -122,6 +125,10 @@ class RegistrationParams(StageParams):
                                          "(the paper ignored it; Azure Kinect needs it)")
     reverse_search_px: int = param(2, "colour->depth reverse mapping: search radius in depth pixels "
                                       "around the first guess for the nearest registered pixel", lo=0, hi=20)
+    cloud_color_reduction: int = param(0, "the coloured cloud samples colour from the JPEG decoded at 1/N size "
+                                          "(libjpeg DCT scaling); 0 = the largest N that keeps the colour image at "
+                                          "least as wide as the depth image (4 for a 12 MP phone image)",
+                                       choices=(0, 1, 2, 4, 8))
 
 
 @dataclass(frozen=True)
@@ -131,6 +138,11 @@ class DepthFilterParams(StageParams):
                                         lo=0.0, hi=1.0)
     max_depth_m: float = param(0.0, "drop depth beyond this range; 0 keeps all (paper s.4.1.1 used 0.3 m for lab scans)",
                                lo=0.0, hi=20.0, unit="m")
+    min_depth_m: float = param(0.0, "drop depth nearer than this; 0 keeps all", lo=0.0, hi=20.0, unit="m")
+    ir_zero_confidence: float = param(20.0, "Azure Kinect: active-IR amplitude (mono16 counts) that maps to confidence 0; "
+                                            "confidence = clip((IR - zero) / (full - zero), 0, 1)", lo=0.0, hi=65535.0)
+    ir_full_confidence: float = param(180.0, "Azure Kinect: active-IR amplitude that maps to confidence 1 (with the "
+                                             "defaults the 0.5 threshold keeps IR >= 100 counts)", lo=1.0, hi=65535.0)
 
 
 @dataclass(frozen=True)
@@ -148,9 +160,55 @@ class YieldParams(StageParams):
                                           unit="g/ml")
 
 
+@dataclass(frozen=True)
+class PeakParams(StageParams):
+    SECTION: ClassVar[str] = "peaks"
+    min_persistence_mm: float = param(
+        1.0, "keep depth peaks whose persistence (peak height over the saddle that joins it to an older peak, on "
+             "the smoothed depth) is at least this. Not given by the paper: ToF noise is about 1 mm at 0.3 m "
+             "(integer mm on the phone), about 0.2 mm after the 5x5 mean, so 1 mm is 5 sigma of the smoothed "
+             "noise, while a fully visible berry's cap rises 2-10 mm over the saddles around it",
+        lo=0.0, hi=1000.0, unit="mm")
+    smooth_px: int = param(5, "NaN-aware box mean (this many px square) of the filtered depth before the peaks, "
+                              "as findpeaks denoises by default; the paper's 5x5 window (s.4.4). 1 = off",
+                           lo=1, hi=31, unit="px")
+    max_peaks: int = param(2000, "keep at most this many peaks (the most persistent) after the edge filter, which "
+                                 "bounds the autoencoder's work on pathological maps", lo=1, hi=1000000)
+
+
+@dataclass(frozen=True)
+class EdgeParams(StageParams):
+    SECTION: ClassVar[str] = "edges"
+    min_edge_distance_px: float = param(7.0, "drop peaks closer than this to an edge of the valid-depth mask, by its "
+                                             "signed distance field (paper s.3: 7 px)", lo=0.0, hi=200.0, unit="px")
+    min_edge_distance_mm: float = param(0.0, "if > 0, replaces min_edge_distance_px by a distance on the object, "
+                                             "turned into pixels by each peak's depth (px = mm * f / z; the paper's "
+                                             "future work)", lo=0.0, hi=200.0, unit="mm")
+    image_border_is_edge: bool = param(True, "treat the image border as an edge (a surface cut by the border makes "
+                                             "false peaks there)")
+    depth_jump_mm: float = param(0.0, "if > 0, a step of more than this between 4-neighbours also counts as an edge "
+                                      "(occlusion boundaries in front of a valid background); 0 = the paper's mask only",
+                                 lo=0.0, hi=1000.0, unit="mm")
+
+
+@dataclass(frozen=True)
+class AutoencoderParams(StageParams):
+    SECTION: ClassVar[str] = "autoencoder"
+    enabled: bool = param(True, "reject peaks whose autoencoder reconstruction error is an outlier (paper s.4.1.2)")
+    model_path: str = param("", "ONNX autoencoder; empty = the model shipped in grape_yield_ros/models/autoencoder.onnx")
+    mad_factor: float = param(2.0, "outlier if MSE > median + mad_factor * MAD of the training MSEs (paper: 2)",
+                              lo=0.0, hi=100.0)
+    submap_px: int = param(20, "training: side of the depth sub-map around each peak (paper: 20); at run time the "
+                               "model's metadata wins", lo=4, hi=128, unit="px")
+    depth_range_mm: float = param(20.0, "training: sub-map depths behind the peak are scaled by this to 0..1 "
+                                        "(clipped; invalid = 1); at run time the model's metadata wins",
+                                  lo=1.0, hi=500.0, unit="mm")
+
+
 #: Every stage section, in pipeline order. Later stages append theirs here.
 SECTIONS: tuple[type[StageParams], ...] = (
-    IngestParams, RegistrationParams, DepthFilterParams, BerryParams, YieldParams,
+    IngestParams, RegistrationParams, DepthFilterParams, PeakParams, EdgeParams, AutoencoderParams, BerryParams,
+    YieldParams,
 )
 
 

@@ -1,0 +1,117 @@
+"""Base of the nodes that consume sensor frames (colour + depth + calibration).
+
+It subscribes to one profile's topics (contract section 1), feeds every message to the
+same :class:`~grape_yield_ros.bag.assembler.FrameAssembler` the bag reader uses, and
+hands each completed :class:`~grape_yield_ros.core.types.Frame` to ``on_frame``. Image
+streams use sensor-data QoS, ``/tf_static`` transient-local; a bad message is logged
+and dropped, never fatal.
+"""
+
+from __future__ import annotations
+
+from rclpy.node import Node
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data)
+
+from ..bag import profiles as P
+from ..bag.assembler import FrameAssembler
+from ..core.params import IngestParams
+from ..errors import GrapeYieldError
+from .conversions import rclpy_types
+from .params import NodeParams
+
+TF_STATIC_QOS = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                           durability=DurabilityPolicy.TRANSIENT_LOCAL)
+RESULT_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+
+
+class FrameNode(Node):
+    """A node fed with Frames. Subclasses implement ``on_frame(frame)``.
+
+    Parameter ``profile`` (``note10`` or ``azure_kinect``) picks the input topics;
+    ``sections`` are the stage parameter sections (schema) the node declares, always
+    with ``ingest``; ``self.cfg.params`` holds their validated values.
+    """
+
+    def __init__(self, name: str, sections: tuple = (), **kw):
+        super().__init__(name, **kw)
+        self.cfg = NodeParams(self, (IngestParams,) + tuple(s for s in sections if s is not IngestParams),
+                              on_change=self._params_changed)
+        profile = self.declare_parameter("profile", "note10").value
+        try:
+            self.profile = P.get_profile(profile)
+        except GrapeYieldError as exc:
+            self.get_logger().fatal(str(exc))
+            raise
+        self.types = rclpy_types()
+        self.assembler = FrameAssembler(self.profile, self.cfg.params.ingest, where=f"node {name}",
+                                        source=f"ros:{self.get_fully_qualified_name()}")
+        topics = self.profile.topics()
+        self._subs = []
+        for topic in self.assembler.topics:
+            msgtype = topics.get(topic)
+            if msgtype is None:
+                continue
+            cls = self.types.cls(msgtype)
+            qos = TF_STATIC_QOS if topic == P.TF_STATIC_TOPIC else qos_profile_sensor_data
+            self._subs.append(self.create_subscription(cls, topic, self._callback(topic), qos))
+        self._last_msg_ns = 0
+        self._settle_timer = self.create_timer(0.01, self._settle)
+        self.get_logger().info(f"profile {self.profile.name}: listening on {len(self._subs)} topics")
+
+    def _settle(self) -> None:
+        wait_ms = self.cfg.params.ingest.live_settle_ms
+        if not wait_ms or not self.assembler.pending:
+            return
+        if (self.get_clock().now().nanoseconds - self._last_msg_ns) * 1e-6 < wait_ms:
+            return
+        try:
+            frames = self.assembler.settle()
+        except GrapeYieldError as exc:
+            self.get_logger().error(str(exc), throttle_duration_sec=5.0)
+            return
+        self._handle(frames)
+
+    def _callback(self, topic: str):
+        def cb(msg):
+            now = self.get_clock().now().nanoseconds
+            self._last_msg_ns = now
+            try:
+                frames = self.assembler.push(topic, msg, now)
+            except GrapeYieldError as exc:
+                self.get_logger().error(f"{topic}: {exc}", throttle_duration_sec=5.0)
+                return
+            self._handle(frames)
+        return cb
+
+    def _handle(self, frames) -> None:
+        for frame in frames:
+            try:
+                self.on_frame(frame)
+            except GrapeYieldError as exc:
+                self.get_logger().error(f"frame at {frame.stamp_ns} dropped: {exc}")
+
+    def _params_changed(self, params) -> None:
+        if hasattr(self, "assembler"):
+            self.assembler.params = params.ingest
+
+    def on_frame(self, frame) -> None:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+
+def spin_node(factory, args=None) -> int:
+    """Init rclpy, build the node with ``factory()``, spin until Ctrl-C / shutdown; exit status 0."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    rclpy.init(args=args)
+    node = None
+    try:
+        node = factory()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
