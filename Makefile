@@ -11,7 +11,7 @@ SAMPLE ?= bags/note10_field.mcap
 DEMO_OUT ?= out/demo
 PYTEST_ARGS ?=
 
-SETUP_INPUTS := setup.py setup.cfg package.xml constraints.txt tools/build_interfaces.py \
+SETUP_INPUTS := setup.py setup.cfg package.xml constraints.txt requirements-ros.txt tools/build_interfaces.py \
                 $(wildcard msg_defs/*/msg/*.msg msg_defs/*/CMakeLists.txt msg_defs/*/package.xml)
 
 .PHONY: setup demo test bench clean
@@ -21,7 +21,7 @@ setup: $(STAMP)
 $(STAMP): $(SETUP_INPUTS)
 	@echo "== set-up: virtual environment in $(VENV) (python: $(PYTHON))"
 	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
-	$(PY) -m pip install --disable-pip-version-check -q -c constraints.txt -e '.[test]'
+	$(PY) -m pip install --disable-pip-version-check -q -c constraints.txt -r requirements-ros.txt -e '.[test]'
 	@echo "== set-up: building the ROS 2 interface packages into $(VENV)"
 	$(PY) tools/build_interfaces.py
 	@touch $(STAMP)
