@@ -212,6 +212,20 @@ SECTIONS: tuple[type[StageParams], ...] = (
 )
 
 
+#: Per sensor profile, the values that differ from the defaults (config/<profile>.yaml).
+PROFILE_OVERRIDES: dict[str, dict[str, Any]] = {
+    "note10": {},
+    "azure_kinect": {},
+}
+
+
+def profile_defaults(profile: str) -> "PipelineParams":
+    """The defaults for one sensor profile (what ``config/<profile>.yaml`` ships)."""
+    if profile not in PROFILE_OVERRIDES:
+        raise ParameterError("profile", profile, "one of " + ", ".join(PROFILE_OVERRIDES))
+    return PipelineParams.defaults().replace(**PROFILE_OVERRIDES[profile])
+
+
 def all_specs() -> dict[str, ParamSpec]:
     """``{"section.name": ParamSpec}`` for every parameter of every stage."""
     return {s.name: s for cls in SECTIONS for s in cls.specs()}
@@ -304,11 +318,12 @@ def load_params_file(path, node_name: str | None = None) -> PipelineParams:
     return PipelineParams.from_flat(stage_values)
 
 
-def dump_params_file(params: PipelineParams, node_name: str = "/**") -> str:
-    """The params-file YAML text for ``params`` (nested per section)."""
+def dump_params_file(params: PipelineParams, node_name: str = "/**", extra: dict | None = None) -> str:
+    """The params-file YAML text for ``params`` (nested per section); ``extra``: node-level
+    parameters written first (``profile``)."""
     import yaml
 
-    nested: dict[str, dict[str, Any]] = {}
+    nested: dict[str, Any] = dict(extra or {})
     for name, value in params.to_flat().items():
         sec, key = name.split(".", 1)
         nested.setdefault(sec, {})[key] = value

@@ -99,9 +99,14 @@ class FrameNode(Node):
 
 
 def spin_node(factory, args=None) -> int:
-    """Init rclpy, build the node with ``factory()``, spin until Ctrl-C / shutdown; exit status 0."""
+    """Init rclpy, build the node with ``factory()``, spin until Ctrl-C / shutdown.
+
+    Exit status 0, or 2 when the node refused its configuration (a bad parameter value).
+    """
     import rclpy
     from rclpy.executors import ExternalShutdownException
+
+    from ..errors import GrapeYieldError
 
     rclpy.init(args=args)
     node = None
@@ -110,6 +115,8 @@ def spin_node(factory, args=None) -> int:
         rclpy.spin(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
+    except GrapeYieldError:
+        return 2  # already logged by the node, naming the bad value
     finally:
         if node is not None:
             node.destroy_node()

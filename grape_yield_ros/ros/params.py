@@ -7,6 +7,7 @@ a bad value at start or on change with the schema's own reason.
 
 from __future__ import annotations
 
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor, SetParametersResult
 
 from ..core.params import SECTIONS, ParameterError, PipelineParams, StageParams
@@ -37,9 +38,13 @@ class NodeParams:
         self.names = [spec.name for cls in sections for spec in cls.specs()]
         specs = {spec.name: spec for cls in sections for spec in cls.specs()}
         values = {}
-        for name, spec in specs.items():
-            values[name] = node.declare_parameter(name, spec.default, _descriptor(spec)).value
         try:
+            for name, spec in specs.items():
+                try:
+                    values[name] = node.declare_parameter(name, spec.default, _descriptor(spec)).value
+                except (InvalidParameterValueException, InvalidParameterTypeException) as exc:
+                    given = getattr(node, "_parameter_overrides", {}).get(name)
+                    raise ParameterError(name, given.value if given is not None else exc, spec.allowed()) from None
             self.params = PipelineParams.from_flat(values)
         except ParameterError as exc:
             node.get_logger().fatal(str(exc))
