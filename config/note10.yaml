@@ -10,6 +10,7 @@
       apply_distortion: true
       reverse_search_px: 2
       cloud_color_reduction: 0
+      occlusion_tolerance_m: 0.005
     depth_filter:
       confidence_threshold: 0.5
       max_depth_m: 0.0
@@ -18,6 +19,7 @@
       ir_full_confidence: 180.0
     peaks:
       min_persistence_mm: 1.0
+      noise_ref_depth_m: 0.3
       smooth_px: 5
       max_peaks: 2000
     edges:

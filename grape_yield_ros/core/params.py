@@ -129,6 +129,9 @@ class RegistrationParams(StageParams):
                                           "(libjpeg DCT scaling); 0 = the largest N that keeps the colour image at "
                                           "least as wide as the depth image (4 for a 12 MP phone image)",
                                        choices=(0, 1, 2, 4, 8))
+    occlusion_tolerance_m: float = param(0.005, "colour->depth reverse mapping: a depth pixel is visible from the "
+                                                "colour camera when within this of its z-buffer cell's nearest depth",
+                                         lo=0.0, hi=0.1, unit="m")
 
 
 @dataclass(frozen=True)
@@ -169,6 +172,9 @@ class PeakParams(StageParams):
              "(integer mm on the phone), about 0.2 mm after the 5x5 mean, so 1 mm is 5 sigma of the smoothed "
              "noise, while a fully visible berry's cap rises 2-10 mm over the saddles around it",
         lo=0.0, hi=1000.0, unit="mm")
+    noise_ref_depth_m: float = param(0.3, "beyond this depth the persistence threshold grows as (z / ref)^2, as ToF "
+                                          "noise does (the return falls as 1/z^2); 0 = one threshold for all depths",
+                                     lo=0.0, hi=20.0, unit="m")
     smooth_px: int = param(5, "NaN-aware box mean (this many px square) of the filtered depth before the peaks, "
                               "as findpeaks denoises by default; the paper's 5x5 window (s.4.4). 1 = off",
                            lo=1, hi=31, unit="px")

@@ -1,0 +1,36 @@
+"""``grape-yield bench``: the benchmark suite (contract section 5)."""
+
+NAME = "bench"
+HELP = "run the benchmarks: each figure beside its anchor measured in the same process (a ratio)"
+
+
+def add_arguments(p):
+    p.add_argument("--quick", action="store_true", help="fewer repeats: the whole suite in under a minute")
+    p.add_argument("--json", metavar="OUT.json", help="also write the figures as a JSON list")
+    p.add_argument("--only", nargs="+", metavar="NAME", default=None,
+                   help="only these figures (exact names or shell patterns such as 'registration*')")
+    p.add_argument("--threads", type=int, default=None,
+                   help="cap thread pools at this many (default and maximum: the usable cores)")
+
+
+def run(args) -> int:
+    import json
+    import os
+    import sys
+
+    from .. import benchmarks
+
+    n = benchmarks.limit_threads(args.threads)
+    print(f"# {benchmarks.machine()}; thread pools capped at {n}", file=sys.stderr)
+    figs = benchmarks.run(quick=args.quick, only=args.only, log=lambda m: print(m, file=sys.stderr))
+    print(benchmarks.format_table(figs))
+    if args.json:
+        tmp = f"{args.json}.tmp"
+        with open(tmp, "w") as fh:
+            json.dump(figs, fh, indent=1)
+            fh.write("\n")
+        os.replace(tmp, args.json)
+    if args.only and not figs:
+        print(f"no figure matched --only {' '.join(args.only)}", file=sys.stderr)
+        return 1
+    return 0
