@@ -22,6 +22,7 @@ COMMANDS = (
     "train_autoencoder",
     "bench",
     "params",
+    "evaluate",
 )
 
 

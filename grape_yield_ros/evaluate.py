@@ -1,0 +1,152 @@
+"""Scoring ``process`` outputs against simulator ground truth (contract sections 3 and 6).
+
+Counted berries (the paper's manual count, s.3 and s.4.3): truth berries of the bunch of
+interest that are at least ``min_visible`` visible in the colour image. A detection
+matches a truth berry when its colour-image centre lies within that berry's projected
+radius (``match_factor`` x radius_mm x f / z) of the berry's projected centre; matching
+is one-to-one, nearest first. Then, per frame:
+
+* TP: detections matched to a counted berry;
+* FP: detections matched to no truth berry at all (a leaf, the rachis, netting; a
+  second detection on one berry also counts here);
+* ignored: detections on a truth berry that is not counted (other bunches, berries
+  hidden below ``min_visible``), as the paper ignored background bunches.
+
+Precision is TP / (TP + FP), recall TP / counted. Count R^2 is given two ways: of the
+linear fit of TP against the counted berries (the paper's Fig. 9a / 17a), and against
+the 1:1 line of detected (TP + FP) vs counted (stricter: a biased count loses).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import GrapeYieldError
+
+
+@dataclass(frozen=True)
+class FrameScore:
+    frame: int
+    counted: int
+    detected: int
+    tp: int
+    fp: int
+    ignored: int
+
+
+def _match(det_uv: np.ndarray, true_uv: np.ndarray, true_r_px: np.ndarray) -> dict[int, int]:
+    """Greedy nearest-first one-to-one matching of detections to truth within each truth radius."""
+    if len(det_uv) == 0 or len(true_uv) == 0:
+        return {}
+    d = np.linalg.norm(det_uv[:, None, :] - true_uv[None, :, :], axis=2)
+    ok = d <= true_r_px[None, :]
+    cand = np.argwhere(ok)
+    order = np.argsort(d[ok], kind="stable")
+    out: dict[int, int] = {}
+    used: set[int] = set()
+    for i, j in cand[order]:
+        if i not in out and j not in used:
+            out[int(i)] = int(j)
+            used.add(int(j))
+    return out
+
+
+def score_frame(det_uv: np.ndarray, truth_frame: dict, *, min_visible: float = 0.3,
+                match_factor: float = 1.0) -> FrameScore:
+    """Score one frame's detections (colour-image centres, (N, 2) px) against its truth."""
+    berries = truth_frame["berries"]
+    K = np.asarray(truth_frame["calibration"]["color"]["K"], dtype=np.float64).reshape(3, 3)
+    f = 0.5 * (K[0, 0] + K[1, 1])
+    R = np.asarray(truth_frame["calibration"]["R"], dtype=np.float64).reshape(3, 3)
+    T = np.asarray(truth_frame["calibration"]["T"], dtype=np.float64)
+    if berries:
+        uv = np.array([b["uv_color"] for b in berries], dtype=np.float64)
+        c = np.array([b["centre_m"] for b in berries], dtype=np.float64) @ R.T + T
+        r_px = match_factor * np.array([b["radius_mm"] for b in berries]) * 1e-3 * f / np.maximum(c[:, 2], 1e-6)
+        counted = np.array([bool(b["of_interest"]) and b["visible_color"] >= min_visible for b in berries])
+    else:
+        uv, r_px, counted = np.zeros((0, 2)), np.zeros(0), np.zeros(0, bool)
+    det = np.asarray(det_uv, dtype=np.float64).reshape(-1, 2)
+    det = det[np.all(np.isfinite(det), axis=1)]
+    m = _match(det, uv, r_px)
+    tp = sum(1 for j in m.values() if counted[j])
+    ignored = len(m) - tp
+    fp = len(det) - len(m)
+    return FrameScore(int(truth_frame["frame"]), int(counted.sum()), len(det), tp, fp, ignored)
+
+
+def r_squared_fit(x: np.ndarray, y: np.ndarray) -> float:
+    """R^2 of the least-squares line y ~ a x + b (NaN with < 3 points or no spread)."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    if len(x) < 3 or np.ptp(x) == 0:
+        return float("nan")
+    a, b = np.polyfit(x, y, 1)
+    ss_res = float(np.sum((y - (a * x + b)) ** 2))
+    ss_tot = float(np.sum((y - y.mean()) ** 2))
+    return 1.0 - ss_res / ss_tot if ss_tot > 0 else float("nan")
+
+
+def r_squared_identity(x: np.ndarray, y: np.ndarray) -> float:
+    """R^2 of y against the 1:1 line y = x (can be negative)."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    ss_tot = float(np.sum((y - y.mean()) ** 2))
+    return 1.0 - float(np.sum((y - x) ** 2)) / ss_tot if len(x) >= 3 and ss_tot > 0 else float("nan")
+
+
+def summarise(scores: list[FrameScore]) -> dict:
+    tp = np.array([s.tp for s in scores])
+    fp = np.array([s.fp for s in scores])
+    counted = np.array([s.counted for s in scores])
+    det = tp + fp
+    with np.errstate(invalid="ignore", divide="ignore"):
+        prec_frames = np.where(det > 0, tp / np.maximum(det, 1), np.nan)
+    return {
+        "frames": len(scores),
+        "counted": int(counted.sum()), "tp": int(tp.sum()), "fp": int(fp.sum()),
+        "ignored": int(sum(s.ignored for s in scores)),
+        "precision": float(tp.sum() / det.sum()) if det.sum() else float("nan"),
+        "mean_frame_precision": float(np.nanmean(prec_frames)) if np.any(det > 0) else float("nan"),
+        "recall": float(tp.sum() / counted.sum()) if counted.sum() else float("nan"),
+        "r2_fit_tp_vs_counted": r_squared_fit(counted, tp),
+        "r2_identity_detected_vs_counted": r_squared_identity(counted, det),
+        "max_fp_per_frame": int(fp.max()) if len(fp) else 0,
+    }
+
+
+def read_detections(out_dir) -> dict[int, np.ndarray]:
+    """``{frame: (N, 2) colour uv}`` from ``OUT/berries.csv``."""
+    path = Path(out_dir) / "berries.csv"
+    if not path.is_file():
+        raise GrapeYieldError(f"{path}: no berries.csv (is this a `grape-yield process` output directory?)")
+    per: dict[int, list] = {}
+    with open(path, newline="") as fh:
+        for row in csv.DictReader(fh):
+            u = float(row["u"]) if row["u"] else np.nan
+            v = float(row["v"]) if row["v"] else np.nan
+            per.setdefault(int(row["frame"]), []).append((u, v))
+    return {k: np.array(v, dtype=np.float64).reshape(-1, 2) for k, v in per.items()}
+
+
+def evaluate(out_dir, truth_path, *, frame_offset: int = 0, min_visible: float = 0.3) -> dict:
+    """Score one ``process`` output directory against one truth file.
+
+    ``frame_offset``: the output's frame number of the truth's frame 0 (``process`` numbers
+    frames across all its bags).
+    """
+    truth = json.loads(Path(truth_path).read_text())
+    dets = read_detections(out_dir)
+    summary = json.loads((Path(out_dir) / "summary.json").read_text())
+    processed = {f["frame"] for f in summary["frames"]}
+    scores = []
+    for tf in truth["frames"]:
+        k = int(tf["frame"]) + frame_offset
+        if k not in processed:
+            continue
+        scores.append(score_frame(dets.get(k, np.zeros((0, 2))), tf, min_visible=min_visible))
+    return {"truth": str(truth_path), "scene": truth.get("scene"), "profile": truth.get("profile"),
+            "per_frame": [s.__dict__ for s in scores], **summarise(scores)}
