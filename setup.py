@@ -26,9 +26,10 @@ setup(
                       "numba"],
     extras_require={
         # Training only: never imported by the runtime. ultralytics is AGPL-3.0.
-        "train": ["torch==2.14.1", "onnx"],
+        "train": ["torch==2.14.1", "onnx==1.23.2"],
         # Anchors for `grape-yield bench` (the alternatives a user would otherwise run).
-        "bench": ["mcap-ros2-support"],
+        # open3d-cpu needs the system library libusb-1.0 (Debian: libusb-1.0-0) to import.
+        "bench": ["open3d-cpu==0.20.0", "findpeaks==2.7.5"],
         "test": ["pytest", "mcap-ros2-support"],
     },
     zip_safe=True,

@@ -33,6 +33,7 @@ from typing import Any, Callable, Iterable
 #: Benchmark modules under grape_yield_ros.benchmarks, in table order. A missing module is skipped.
 MODULES: tuple[str, ...] = (
     "registration",
+    "peaks",
 )
 
 NOT_INSTALLED = "anchor not installed: "

@@ -1,0 +1,299 @@
+"""Benchmarks of the depth stage: ``peaks_ms`` and ``depth_stage_ms``.
+
+``peaks_ms``: persistence peaks (all of them, no threshold) of one 640x480 depth map (as
+the pipeline feeds it: after the 5x5 NaN-aware mean; the unsmoothed map's time is given
+beside it), the project's numba implementation beside two anchors run on the same map
+in the same process, with the identical peak set asserted:
+
+* ``findpeaks`` (PyPI) topology method, ``findpeaks.stats.topology`` called directly on
+  the height map ``-depth_mm`` (its denoise / scale / grey-conversion preprocessing is
+  what ``findpeaks(method="topology")`` would add; switched off here);
+* a pure-Python port of Huber's imagepers loop (the method the paper cites).
+
+The map is a synthetic field-like scene (a bunch of berries in front of leaves, ToF
+noise), every pixel valid (the anchors have no notion of invalid pixels) and every
+depth distinct (the anchors break ties differently; with distinct values all three
+must agree exactly). The global maximum's persistence is infinite in theory and each
+implementation reports a different stand-in, so it is compared by position only.
+
+``depth_stage_ms``: confidence filter + peaks + SDF filter + 3D points + autoencoder,
+:meth:`DepthBerryDetector.detect` on the same map with holes and a confidence map.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from . import figure, time_call
+
+NAMES = ("peaks_ms", "depth_stage_ms")
+H, W = 480, 640
+FX = FY = 520.0
+
+
+def make_distinct(d32: np.ndarray) -> np.ndarray:
+    """The float32 map with duplicate values nudged up by one ulp until every value is distinct."""
+    d32 = np.array(d32, dtype=np.float32, copy=True)
+    for _ in range(100):
+        flat = d32.ravel()
+        order = np.argsort(flat, kind="stable")
+        s = flat[order]
+        dup = np.flatnonzero(s[1:] == s[:-1]) + 1
+        if dup.size == 0:
+            break
+        flat[order[dup]] = np.nextafter(flat[order[dup]], np.float32(np.inf))
+    return d32
+
+
+def bench_depth(seed: int = 0, n_berries: int = 120) -> tuple[np.ndarray, np.ndarray]:
+    """(depth float32 (480, 640) metres, every value distinct and valid; confidence float32)."""
+    rng = np.random.default_rng(seed)
+    vv, uu = np.mgrid[0:H, 0:W].astype(np.float64)
+    xn, yn = (uu - W / 2) / FX, (vv - H / 2) / FY
+    # background: a tilted leafy surface 0.45-0.6 m with gentle undulation
+    depth = 0.52 + 0.05 * xn + 0.03 * yn + 0.004 * np.sin(uu / 23.0) * np.cos(vv / 31.0)
+    # bunch: berries (spheres r 6-9 mm) in a cone around (0, 0, 0.3)
+    for _ in range(n_berries):
+        r = rng.uniform(0.006, 0.009)
+        c = np.array([rng.normal(0, 0.03), rng.normal(0.0, 0.05), 0.30 + abs(rng.normal(0, 0.02))])
+        # ray (xn, yn, 1) meets sphere |t*ray - c| = r
+        a = xn ** 2 + yn ** 2 + 1.0
+        b = xn * c[0] + yn * c[1] + c[2]
+        disc = b ** 2 - a * (c @ c - r ** 2)
+        hit = disc > 0
+        t = np.where(hit, (b - np.sqrt(np.where(hit, disc, 0.0))) / a, np.inf)
+        depth = np.minimum(depth, t)
+    depth = depth + rng.normal(0.0, 0.0008, depth.shape)
+    d32 = make_distinct(depth.astype(np.float32))
+    conf = np.clip(1.5 - 2.0 * (depth - 0.3) / 0.3, 0.0, 1.0).astype(np.float32)   # < 0.5 beyond 0.45 m
+    return d32, conf
+
+
+# --------------------------------------------------------------------------- anchors
+
+
+def huber_persistence(height: np.ndarray) -> dict[tuple[int, int], float]:
+    """Pure-Python port of Huber's imagepers loop (8-neighbours, elder rule), super-level sets.
+
+    ``height`` (H, W); returns ``{(row, col): persistence}`` with the global maximum's
+    persistence reported as ``inf``. Ties are broken as in imagepers (Python's sort of
+    (value, (row, col)) descending), which differs from the project's rule; use it on
+    maps with distinct values.
+    """
+    h, w = height.shape
+    vals = height.tolist()
+    pix = [(i, j) for i in range(h) for j in range(w)]
+    pix.sort(key=lambda p: (vals[p[0]][p[1]], p), reverse=True)
+    parent: dict = {}
+    weight: dict = {}
+
+    def find(x):
+        root = x
+        while parent[root] != root:
+            root = parent[root]
+        while parent[x] != root:
+            parent[x], x = root, parent[x]
+        return root
+
+    def union(a, b):
+        ra, rb = find(a), find(b)
+        if ra == rb:
+            return
+        if weight[ra] >= weight[rb]:
+            parent[rb] = ra
+        else:
+            parent[ra] = rb
+
+    out: dict = {}
+    for k, p in enumerate(pix):
+        v = vals[p[0]][p[1]]
+        i, j = p
+        roots = set()
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                q = (i + di, j + dj)
+                if (di or dj) and q in parent:
+                    roots.add(find(q))
+        comps = sorted(((vals[r[0]][r[1]], r) for r in roots), reverse=True)
+        if k == 0:
+            out[p] = float("inf")
+        parent[p] = p
+        weight[p] = -k
+        if comps:
+            elder = comps[0][1]
+            union(elder, p)
+            for birth, q in comps[1:]:
+                if q not in out:
+                    out[q] = birth - v
+                union(elder, q)
+    return out
+
+
+def findpeaks_persistence(height: np.ndarray) -> dict[tuple[int, int], float]:
+    """``findpeaks.stats.topology`` on ``height``: ``{(row, col): persistence}`` (global max as inf)."""
+    import logging
+
+    from findpeaks import stats
+
+    logging.getLogger("findpeaks").setLevel(logging.ERROR)
+    logging.getLogger("findpeaks.stats").setLevel(logging.ERROR)
+    res = stats.topology(np.asarray(height, dtype=np.float64))
+    out = {}
+    for p, birth, pers, death in res["groups0"]:
+        out[(int(p[0]), int(p[1]))] = float("inf") if death is None else float(pers)
+    return out
+
+
+def _project_dict(pk, width: int) -> dict[tuple[int, int], float]:
+    out = {}
+    for idx, p, s in zip(pk.index.tolist(), pk.persistence_mm.tolist(), pk.saddle_index.tolist()):
+        out[divmod(int(idx), width)] = float("inf") if s < 0 else p
+    return out
+
+
+def assert_same_peaks(a: dict, b: dict, what: str) -> None:
+    """Same peak positions and the same finite persistences (rel. 1e-9); raises AssertionError."""
+    if set(a) != set(b):
+        extra, missing = set(a) - set(b), set(b) - set(a)
+        raise AssertionError(f"{what}: peak sets differ ({len(extra)} only in project, {len(missing)} only in anchor)")
+    for k, v in a.items():
+        w = b[k]
+        if np.isinf(v) or np.isinf(w):
+            if not (np.isinf(v) and np.isinf(w)):
+                raise AssertionError(f"{what}: peak {k} never dies in one implementation only")
+        elif abs(v - w) > 1e-9 * max(1.0, abs(v)) + 1e-9:
+            raise AssertionError(f"{what}: peak {k} persistence {v} vs {w}")
+
+
+def figures(quick: bool) -> list[dict]:
+    from ..core import peaks as P
+
+    from ..core.depth_filter import smooth_depth
+    from ..core.params import PeakParams
+
+    raw, conf = bench_depth()
+    # the peaks stage's real input: the depth after the pipeline's 5x5 NaN-aware mean
+    depth = make_distinct(smooth_depth(raw, PeakParams().smooth_px))
+    P.warmup()
+    pk = P.persistence_peaks(depth)
+    reps = 30 if quick else 200
+    t_proj = time_call(lambda: P.persistence_peaks(depth), repeats=reps, warmup=3)
+    t_raw = time_call(lambda: P.persistence_peaks(raw), repeats=reps, warmup=3)
+    n_raw = len(P.persistence_peaks(raw))
+    project = _project_dict(pk, W)
+    height_mm = -depth.astype(np.float64) * 1000.0
+    figs = []
+
+    t0 = time.perf_counter()
+    hub = huber_persistence(height_mm)
+    t_hub = 1000.0 * (time.perf_counter() - t0)
+    assert_same_peaks(project, hub, "project vs pure-Python Huber")
+
+    extra = {"peaks_found": len(pk), "map": "640x480 synthetic bunch over leaves (0.8 mm noise), 5x5 mean as in "
+                                            "the pipeline, all valid, distinct depths",
+             "unsmoothed_map_ms": round(t_raw, 3), "unsmoothed_map_peaks": n_raw,
+             "identical_to": ["pure-Python Huber loop"],
+             "pure_python_huber_ms": round(t_hub, 1), "ratio_vs_pure_python": round(t_hub / t_proj, 1),
+             "repeats": reps}
+    try:
+        import findpeaks  # noqa: F401
+    except ImportError:
+        figs.append(figure("peaks_ms", t_proj, "ms", "findpeaks topology, same map", missing="findpeaks", **extra))
+    else:
+        t0 = time.perf_counter()
+        fp = findpeaks_persistence(height_mm)
+        t_fp = 1000.0 * (time.perf_counter() - t0)
+        assert_same_peaks(project, fp, "project vs findpeaks topology")
+        extra["identical_to"].append("findpeaks.stats.topology")
+        figs.append(figure("peaks_ms", t_proj, "ms", "findpeaks topology, same map", t_fp, **extra))
+
+    # the whole depth stage on the same map with a confidence map (holes) and the shipped model
+    from ..core.autoencoder import DEFAULT_MODEL
+    from ..core.depth_berries import DepthBerryDetector
+    from ..core.params import PipelineParams
+    from ..core.types import Calibration, CameraModel, Frame
+
+    K = np.array([[FX, 0, W / 2], [0, FY, H / 2], [0, 0, 1.0]])
+    cam = CameraModel(W, H, K)
+    calib = Calibration(CameraModel(4032, 3024, np.array([[3000.0, 0, 2016], [0, 3000.0, 1512], [0, 0, 1]])), cam,
+                        np.eye(3), np.array([0.01, 0.0, 0.0]))
+    frame = Frame(0, 0, raw, calib, confidence=conf)
+    have_model = DEFAULT_MODEL.is_file()
+    det = DepthBerryDetector(PipelineParams.defaults(), calib, model_path=None if have_model else False)
+    det.detect(frame)
+    res = det.detect(frame)
+    t_stage = time_call(lambda: det.detect(frame), repeats=reps, warmup=2)
+    figs.append(figure("depth_stage_ms", t_stage, "ms", "—", note=(
+        "filter + 5x5 mean + peaks + SDF + 3D + autoencoder" if have_model else
+        "filter + 5x5 mean + peaks + SDF + 3D (no autoencoder model shipped)"),
+        stages_ms={k: round(v, 3) for k, v in res.timings_ms.items()},
+        peaks_over_threshold=len(res), peaks_scored_by_autoencoder=int(np.sum(np.isfinite(res.ae_error))),
+        peaks_kept=res.n_kept, repeats=reps))
+    return figs
+
+
+# --------------------------------------------------------------------------- scoring against simulator truth
+
+
+def match_berries(centres_m: np.ndarray, truth_frame: dict, *, min_visible: float = 0.3,
+                  tol_radii: float = 1.0) -> dict:
+    """Score estimated berry centres (N, 3) (depth optical frame, m) against one truth frame.
+
+    One-to-one assignment (Hungarian) of estimates to true berries whose centres lie
+    within ``tol_radii`` true radii. A match to a berry at least ``min_visible`` visible
+    in colour is a true positive; a match to a less visible one is ignored (neither TP
+    nor FP); an unmatched estimate is a false positive. Returns
+    ``{"tp", "fp", "ignored", "n_true"}`` with ``n_true`` the berries at least ``min_visible``.
+    """
+    from scipy.optimize import linear_sum_assignment
+
+    B = truth_frame["berries"]
+    P = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
+    vis = np.array([b["visible_color"] for b in B], dtype=np.float64)
+    n_true = int(np.sum(vis >= min_visible))
+    if len(P) == 0 or len(B) == 0:
+        return {"tp": 0, "fp": int(len(P)), "ignored": 0, "n_true": n_true}
+    C = np.array([b["centre_m"] for b in B], dtype=np.float64)
+    R = np.array([b["radius_mm"] for b in B], dtype=np.float64) / 1000.0
+    D = np.linalg.norm(P[:, None, :] - C[None], axis=2) / R[None]
+    cost = np.where(D <= tol_radii, D, 1e6)
+    r, c = linear_sum_assignment(cost)
+    c = c[cost[r, c] < 1e6]
+    tp = int(np.sum(vis[c] >= min_visible))
+    ignored = int(c.size - tp)
+    return {"tp": tp, "fp": int(len(P) - c.size), "ignored": ignored, "n_true": n_true}
+
+
+def summarise_scores(rows: list[dict]) -> dict:
+    """Totals over frames: precision, recall, per-frame count R^2 (linear fit, as the paper) and
+    against the identity line, false positives per frame."""
+    tp = np.array([r["tp"] for r in rows], float)
+    fp = np.array([r["fp"] for r in rows], float)
+    nt = np.array([r["n_true"] for r in rows], float)
+    count = tp + fp
+    out = {"frames": len(rows), "tp": int(tp.sum()), "fp": int(fp.sum()), "n_true": int(nt.sum()),
+           "precision": float(tp.sum() / max(tp.sum() + fp.sum(), 1.0)),
+           "recall": float(tp.sum() / max(nt.sum(), 1.0)),
+           "fp_per_frame": float(fp.mean()) if len(rows) else 0.0}
+    if len(rows) > 1 and np.std(nt) > 0 and np.std(count) > 0:
+        out["count_r2_fit"] = float(np.corrcoef(count, nt)[0, 1] ** 2)
+        out["count_r2_identity"] = float(1 - np.sum((nt - count) ** 2) / np.sum((nt - nt.mean()) ** 2))
+    return out
+
+
+def score_process_output(out_dir, truth_json, *, min_visible: float = 0.3) -> dict:
+    """Score ``OUT/berries.csv`` of ``grape-yield process`` against ``OUT.truth.json`` of ``simulate``."""
+    import csv
+    import json
+    from pathlib import Path
+
+    truth = json.loads(Path(truth_json).read_text())
+    by_frame: dict[int, list] = {}
+    with open(Path(out_dir) / "berries.csv", newline="") as fh:
+        for row in csv.DictReader(fh):
+            by_frame.setdefault(int(row["frame"]), []).append((float(row["x_m"]), float(row["y_m"]), float(row["z_m"])))
+    rows = [match_berries(np.array(by_frame.get(f["frame"], []), float).reshape(-1, 3), f, min_visible=min_visible)
+            for f in truth["frames"]]
+    return summarise_scores(rows)
