@@ -1,0 +1,47 @@
+"""``grape-yield simulate``: a synthetic RGB-D bag with its ground truth beside it."""
+
+NAME = "simulate"
+HELP = "write a synthetic sensor bag (note10 / azure_kinect) and OUT.truth.json (ground truth)"
+
+
+def add_arguments(p):
+    p.add_argument("--profile", choices=("note10", "azure_kinect"), default="note10", help="sensor profile")
+    p.add_argument("--scene", choices=("field", "lab", "vine", "checkerboard"), default="field",
+                   help="field: a bunch on the vine; lab: turntable, 200 mm, one frame per 10 deg; "
+                        "vine: vines without grapes; checkerboard: calibration board poses")
+    p.add_argument("--frames", type=int, default=10, help="number of colour/depth pairs")
+    p.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
+    p.add_argument("-o", "--output", required=True, help="OUT.mcap (bare MCAP) or a directory name (rosbag2)")
+    p.add_argument("--cultivar", choices=("chardonnay", "red", "random"), default="chardonnay")
+    p.add_argument("--color-encoding", choices=("jpeg", "bgra8", "bgr8", "rgb8"), default=None,
+                   help="azure only: raw colour encoding or jpeg on /rgb/image_raw/compressed (default bgra8)")
+    p.add_argument("--depth-encoding", choices=("16UC1", "32FC1"), default=None,
+                   help="azure only: 16UC1 mm (default) or 32FC1 m")
+    p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of the colour images")
+    p.add_argument("--no-noise", action="store_true", help="no depth noise (geometry and ToF bias only)")
+    p.add_argument("--orphans", type=int, default=-1,
+                   help="depth frames without a colour partner to add (default: one per 5 frames)")
+    p.add_argument("--compression", choices=("none", "zstd"), default="none", help="MCAP chunk compression")
+    p.add_argument("--berries", type=int, nargs=2, metavar=("MIN", "MAX"), default=None,
+                   help="berries per bunch (default 40 250)")
+
+
+def run(args) -> int:
+    from ..errors import ParameterError
+    from ..sim.config import SimParams
+    from ..sim.generate import simulate
+
+    if args.frames < 0:
+        raise ParameterError("frames", args.frames, "an integer >= 0")
+    if not 1 <= args.jpeg_quality <= 100:
+        raise ParameterError("jpeg_quality", args.jpeg_quality, "1..100")
+    kw = dict(cultivar=args.cultivar, jpeg_quality=args.jpeg_quality, noise=not args.no_noise, orphans=args.orphans)
+    if args.berries:
+        lo, hi = args.berries
+        if not 1 <= lo <= hi:
+            raise ParameterError("berries", args.berries, "1 <= MIN <= MAX")
+        kw.update(berries_min=lo, berries_max=hi)
+    simulate(args.profile, args.scene, args.frames, args.seed, args.output, params=SimParams(**kw),
+             color_encoding=args.color_encoding, depth_encoding=args.depth_encoding,
+             compression=None if args.compression == "none" else args.compression)
+    return 0

@@ -1,0 +1,305 @@
+"""Whole synthetic captures: scenes -> renders -> ground truth -> input bag.
+
+:func:`simulate` writes ``OUT.mcap`` (contract section 1, via
+:class:`~grape_yield_ros.bag.writer.InputBagWriter`) and ``OUT.truth.json`` beside it
+(contract section 6). Same arguments, same bytes: every random draw comes from
+``numpy.random.default_rng([seed, stream, frame])`` and the kernels are deterministic.
+
+Timing: ``note10`` captures are a few seconds apart (one bunch per capture, as in the
+paper's field trial) with the colour stamp a few ms off the depth stamp; ``azure_kinect``
+is a 5 Hz recording of a slowly drifting hand-held camera. "Orphan" captures (a depth
+frame whose colour frame was lost) are added so that pairing is exercised; they are not
+frames of the truth (``frame`` counts colour/depth pairs in bag order).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..core.types import Calibration
+from ..errors import ParameterError
+from .config import PROFILES, SCENES, SimParams, make_calibration
+from .render import make_canvas, render_color, render_depth
+from .scene import Scene, moved
+from . import scenes as S
+
+log = logging.getLogger("grape_yield_ros.sim")
+
+#: Capture start (late February 2024, two weeks before harvest, Auckland), ns.
+T0_NS = 1_708_905_600 * 1_000_000_000
+#: Field site (Villa Maria Estate, Mangere, Auckland): latitude, longitude, altitude.
+SITE = (-36.9868, 174.8084, 22.0)
+
+BOARD = {"cols": 9, "rows": 7, "square_m": 0.020, "margin_m": 0.015}
+
+
+@dataclass
+class FrameOut:
+    """One rendered capture."""
+
+    stamp_ns: int
+    color_stamp_ns: int | None
+    depth: object
+    color: object | None
+    truth: dict | None
+
+
+def _rngs(seed: int, frame: int):
+    return (np.random.default_rng([seed, 2, frame]), np.random.default_rng([seed, 3, frame]))
+
+
+def berry_truth(scene: Scene, cal: Calibration, depth_render, color_render) -> list[dict]:
+    """Per-berry ground truth (contract section 6 plus extra keys)."""
+    nb_ = len(scene.berries)
+    if nb_ == 0:
+        return []
+    C = np.array([b.centre for b in scene.berries])
+    Cc = C @ cal.R.T + cal.T
+    uv_c, _ = cv2.projectPoints(Cc.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cal.color.K, cal.color.D)
+    uv_c = uv_c.reshape(-1, 2)
+    uv_d, _ = cv2.projectPoints(C.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cal.depth.K, cal.depth.D)
+    uv_d = uv_d.reshape(-1, 2)
+    ds, dc = depth_render.cast, color_render.cast if color_render is not None else None
+    vis_d = np.where(ds.sil > 0, ds.front / np.maximum(ds.sil, 1), 0.0)
+    vis_c = np.where(dc.sil > 0, dc.front / np.maximum(dc.sil, 1), 0.0) if dc is not None else np.zeros(nb_)
+    out = []
+    for i, b in enumerate(scene.berries):
+        out.append({
+            "centre_m": [round(float(x), 7) for x in b.centre],
+            "semi_axes_mm": [round(float(x) * 1e3, 4) for x in b.semi],
+            "axes": [[round(float(x), 6) for x in b.Q[:, k]] for k in range(3)],
+            "radius_mm": round(b.radius * 1e3, 4),
+            "visible_color": round(float(min(vis_c[i], 1.0)), 4),
+            "visible_depth": round(float(min(vis_d[i], 1.0)), 4),
+            "uv_color": [round(float(x), 3) for x in uv_c[i]],
+            "uv_depth": [round(float(x), 3) for x in uv_d[i]],
+            "bunch": int(b.bunch),
+            "of_interest": bool(b.of_interest),
+            "withered": bool(b.withered),
+            "peak_height_mm": round(b.peak_h_m * 1e3, 4),
+            "peak_width": round(float(b.peak_w), 4),
+        })
+    return out
+
+
+def _board_truth(scene: Scene, cal: Calibration) -> dict:
+    b = scene.extras["board"]
+    corners = np.asarray(b["corners"])
+    Cc = corners @ cal.R.T + cal.T
+    uv_c, _ = cv2.projectPoints(Cc.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cal.color.K, cal.color.D)
+    uv_d, _ = cv2.projectPoints(corners.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), cal.depth.K, cal.depth.D)
+    Rb = np.stack([b["E1"], b["E2"], b["N"]], 1)
+    return {
+        "squares": [BOARD["cols"], BOARD["rows"]],
+        "inner_corners": [BOARD["cols"] - 1, BOARD["rows"] - 1],
+        "square_m": BOARD["square_m"],
+        "margin_m": BOARD["margin_m"],
+        "black_square": "(i + j) even, i along E1 from -cols/2, j along E2 from -rows/2",
+        "R_board_to_depth": [round(float(x), 8) for x in Rb.ravel()],
+        "centre_m": [round(float(x), 7) for x in b["centre"]],
+        "corners_m": [[round(float(x), 7) for x in c] for c in corners],
+        "corners_uv_color": [[round(float(x), 3) for x in c] for c in uv_c.reshape(-1, 2)],
+        "corners_uv_depth": [[round(float(x), 3) for x in c] for c in uv_d.reshape(-1, 2)],
+    }
+
+
+class _SceneSource:
+    """Yields one :class:`Scene` per capture index for a profile and scene kind."""
+
+    def __init__(self, profile: str, kind: str, seed: int, cal: Calibration, p: SimParams):
+        self.profile, self.kind, self.seed, self.cal, self.p = profile, kind, seed, cal, p
+        # the Azure Kinect's NFOV mode sees nothing nearer than 0.5 m (p.min_range_m)
+        self.depth_range = (0.15, 0.40) if profile == "note10" else (0.50, 0.75)
+        self.lab_d = 0.200 if profile == "note10" else 0.550
+        self.board_range = (0.25, 0.45) if profile == "note10" else (0.55, 0.90)
+        self._lab = None
+        self._angles: list = []
+        self._base = None
+
+    def _lab_next(self):
+        while not self._angles:
+            k = 0 if self._lab is None else self._lab[2] + 1
+            rng = np.random.default_rng([self.seed, 5, k])
+            g = S.lab_bunch(rng, self.p)
+            sess = S.lab_session(rng, g)
+            self._angles = [a for a in range(36) if not S.lab_post_hides(g, sess, np.deg2rad(10 * a), self.lab_d)]
+            self._lab = (g, sess, k)
+        a = self._angles.pop(0)
+        g, sess, k = self._lab
+        return (S.build_lab(None, self.p, g, np.deg2rad(10 * a), sess, self.lab_d),
+                {"bunch_session": k, "angle_deg": 10 * a})
+
+    def scene(self, idx: int, rng) -> tuple[Scene, dict]:
+        fy, h = self.cal.color.fy, self.cal.color.height
+        if self.kind == "lab":
+            return self._lab_next()
+        if self.kind == "checkerboard":
+            return S.build_checkerboard(rng, self.p, BOARD, self.board_range), {}
+        if self.profile == "azure_kinect":
+            # one scene, hand-held camera drifting a little from frame to frame
+            if self._base is None:
+                brng = np.random.default_rng([self.seed, 6])
+                if self.kind == "field":
+                    self._base = S.build_field(brng, self.p, fy, h, depth_range=self.depth_range)
+                else:
+                    self._base = S.build_vine(brng, self.p, fy, h, depth_range=self.depth_range)
+                self._drift = (np.zeros(3), np.zeros(3))
+            ang, tr = self._drift
+            ang = ang + rng.normal(0, 0.004, 3)
+            tr = tr + rng.normal(0, 0.002, 3)
+            self._drift = (ang, tr)
+            Rm = S.rot([1, 0, 0], ang[0]) @ S.rot([0, 1, 0], ang[1]) @ S.rot([0, 0, 1], ang[2])
+            return moved(self._base, Rm, tr), {}
+        if self.kind == "field":
+            return S.build_field(rng, self.p, fy, h, depth_range=self.depth_range), {}
+        return S.build_vine(rng, self.p, fy, h, depth_range=self.depth_range), {}
+
+
+def simulate(profile: str, scene: str, frames: int, seed: int, out: str | os.PathLike, *,
+             params: SimParams = SimParams(), color_encoding: str | None = None, depth_encoding: str | None = None,
+             compression: str | None = None, overwrite: bool = True, truth_path: str | None = None) -> dict:
+    """Write a synthetic bag at ``out`` and its ground truth at ``OUT.truth.json``.
+
+    Returns the truth dictionary. ``out`` ending in ``.mcap`` is a bare MCAP file,
+    otherwise a rosbag2 directory.
+    """
+    from ..bag.writer import InputBagWriter
+
+    if profile not in PROFILES:
+        raise ParameterError("profile", profile, ", ".join(PROFILES))
+    if scene not in SCENES:
+        raise ParameterError("scene", scene, ", ".join(SCENES))
+    if int(frames) < 0:
+        raise ParameterError("frames", frames, "an integer >= 0")
+    p = params
+    out = Path(out)
+    truth_path = Path(truth_path) if truth_path else _truth_path(out)
+    cal = make_calibration(profile, np.random.default_rng([seed, 1]))
+    src = _SceneSource(profile, scene, seed, cal, p)
+    n_orph = p.orphans if p.orphans >= 0 else int(frames) // 5
+    orphan_at = set(np.random.default_rng([seed, 4]).choice(max(int(frames), 1), size=min(n_orph, int(frames)),
+                                                            replace=False).tolist()) if frames else set()
+    dcv = make_canvas(cal.depth, p.supersample)
+    ccv = make_canvas(cal.color, 1, need_rays=False)
+    aperture = (p.aperture_mm if profile == "note10" else p.azure_aperture_mm) * 1e-3
+    min_range = p.min_range_m if profile == "note10" else p.azure_min_range_m
+    trng = np.random.default_rng([seed, 7])
+    color_offset = trng.uniform(*p.color_offset_ms) * 1e6
+    t = T0_NS + int(trng.integers(0, 8 * 3600)) * 1_000_000_000
+    lat, lon, alt = SITE[0] + trng.normal(0, 3e-4), SITE[1] + trng.normal(0, 3e-4), SITE[2]
+    heading = trng.uniform(0, 2 * np.pi)
+    truth = {"profile": profile, "scene": scene, "seed": int(seed), "frames": [],
+             "generator": {"name": "grape_yield_ros.sim", "params": _params_dict(p)},
+             "calibration": cal.to_dict()}
+    kw = {}
+    if profile == "azure_kinect":
+        kw["depth_encoding"] = depth_encoding or "16UC1"
+        kw["color_encoding"] = color_encoding or "bgra8"
+    elif color_encoding not in (None, "jpeg") or depth_encoding not in (None, "16UC1"):
+        raise ParameterError("color_encoding/depth_encoding", (color_encoding, depth_encoding),
+                             "jpeg / 16UC1 for note10")
+    t_start = time.perf_counter()
+    with InputBagWriter(out, profile, cal, jpeg_quality=p.jpeg_quality, overwrite=overwrite,
+                        compression=compression, **kw) as w:
+        k_pair = 0
+        for idx in range(int(frames)):
+            t_frame = time.perf_counter()
+            srng, nrng = _rngs(seed, idx)
+            if profile == "note10":
+                t += int(trng.uniform(*p.capture_gap_s) * 1e9)
+            else:
+                t += int(1e9 / p.azure_rate_hz)
+            if idx in orphan_at:
+                # a capture whose colour frame was lost: depth only, well away from any colour stamp
+                osc, _ = src.scene(idx, np.random.default_rng([seed, 8, idx])) if scene != "lab" else (None, None)
+                if osc is not None:
+                    od = render_depth(osc, cal.depth, p, np.random.default_rng([seed, 9, idx]),
+                                      quantise_depth16=profile == "note10", cv=dcv, min_range_m=min_range)
+                    _write_depth(w, profile, t, od)
+                    t += int(1e9 / p.azure_rate_hz) if profile == "azure_kinect" else int(1.5e9)
+            sc, info = src.scene(idx, srng)
+            dr = render_depth(sc, cal.depth, p, nrng, quantise_depth16=profile == "note10", cv=dcv,
+                              min_range_m=min_range)
+            cr = render_color(sc, cal.color, cal.R, cal.T, p, seed * 1000 + idx, aperture, cv=ccv)
+            jitter = trng.uniform(-1.0, 1.0) * 1e6
+            tc = int(t + color_offset + jitter)
+            # bag order: whichever stamp comes first
+            if tc < t:
+                w.write_color(tc, cr.image)
+                _write_depth(w, profile, t, dr)
+            else:
+                _write_depth(w, profile, t, dr)
+                w.write_color(tc, cr.image)
+            if profile == "note10":
+                lat += np.cos(heading) * trng.uniform(1, 3) / 111_000.0
+                lon += np.sin(heading) * trng.uniform(1, 3) / (111_000.0 * np.cos(np.deg2rad(lat)))
+                w.write_fix(t, lat + trng.normal(0, 2e-5), lon + trng.normal(0, 2e-5), alt + trng.normal(0, 2.0))
+            tilt = trng.normal(0, 0.08, 2)
+            g = 9.80665 * np.array([np.sin(tilt[0]), -np.cos(tilt[0]) * np.cos(tilt[1]), np.sin(tilt[1])])
+            w.write_imu(t, g + trng.normal(0, 0.02, 3))
+            ft = {"frame": k_pair, "stamp_ns": int(t), "color_stamp_ns": int(tc), "calibration": cal.to_dict(),
+                  "berries": berry_truth(sc, cal, dr, cr), "info": _info(sc, info)}
+            if scene == "checkerboard":
+                ft["board"] = _board_truth(sc, cal)
+            truth["frames"].append(ft)
+            k_pair += 1
+            log.info("simulate %s/%s frame %d/%d: %d berries (%d of interest), %.1f s", profile, scene, idx + 1,
+                     frames, len(sc.berries), sum(b.of_interest for b in sc.berries),
+                     time.perf_counter() - t_frame)
+    _write_json_atomic(truth_path, truth)
+    log.info("wrote %s and %s in %.1f s", out, truth_path, time.perf_counter() - t_start)
+    return truth
+
+
+def _write_depth(w, profile, stamp, dr) -> None:
+    if profile == "note10":
+        w.write_depth(stamp, dr.depth_m, confidence=dr.confidence)
+    else:
+        w.write_depth(stamp, dr.depth_m, ir=dr.ir)
+
+
+def _info(sc: Scene, info: dict) -> dict:
+    d = dict(info)
+    for k, v in sc.extras.items():
+        if k == "board":
+            continue
+        d[k] = v.item() if isinstance(v, np.generic) else v
+    d["focus_m"] = round(float(sc.focus_m), 5)
+    d["ir_ambient"] = round(float(sc.ir_ambient), 5)
+    return d
+
+
+def _params_dict(p: SimParams) -> dict:
+    import dataclasses
+
+    return {f.name: getattr(p, f.name) for f in dataclasses.fields(p)}
+
+
+def _truth_path(out: Path) -> Path:
+    name = out.name[:-5] if out.name.endswith(".mcap") else out.name
+    return out.with_name(name + ".truth.json")
+
+
+def _write_json_atomic(path: Path, obj) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as fh:
+        json.dump(obj, fh, separators=(",", ":"), default=_json_default)
+    os.replace(tmp, path)
+
+
+def _json_default(o):
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, tuple):
+        return list(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
