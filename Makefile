@@ -9,6 +9,8 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.grape-yield-setup
 SAMPLE ?= bags/note10_field.mcap
 DEMO_OUT ?= out/demo
+# depth peaks only until the YOLO stage exists (then: fused, the default of `process`)
+DETECTOR ?= peaks
 PYTEST_ARGS ?=
 
 SETUP_INPUTS := setup.py setup.cfg package.xml constraints.txt requirements-ros.txt tools/build_interfaces.py \
@@ -27,7 +29,7 @@ $(STAMP): $(SETUP_INPUTS)
 	@touch $(STAMP)
 
 demo: $(STAMP)
-	$(VENV)/bin/grape-yield process $(SAMPLE) -o $(DEMO_OUT)
+	$(VENV)/bin/grape-yield process $(SAMPLE) -o $(DEMO_OUT) --detector $(DETECTOR)
 
 test: $(STAMP)
 	$(PY) -m pytest -q $(PYTEST_ARGS) test

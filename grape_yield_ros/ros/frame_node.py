@@ -107,7 +107,9 @@ def spin_node(factory, args=None) -> int:
     from rclpy.executors import ExternalShutdownException
 
     from ..errors import GrapeYieldError
+    from .dds import apply_loopback_env
 
+    apply_loopback_env()  # DDS on this machine unless the user chose their own set-up
     rclpy.init(args=args)
     node = None
     try:
