@@ -86,3 +86,16 @@ def test_unknown_detector_refused_clearly(note10_bag, tmp_path, capsys):
     bag, _, _ = note10_bag
     rc = main(["process", str(bag), "-o", str(tmp_path / "o"), "--detector", "yolo"])
     assert rc == 2
+
+
+def test_sample_bag_frames_are_gps_tagged(tmp_path):
+    from pathlib import Path
+
+    bag = Path(__file__).resolve().parents[1] / "bags" / "note10_field.mcap"
+    truth = json.loads(bag.with_name("note10_field.truth.json").read_text())
+    out = tmp_path / "out"
+    assert main(["process", str(bag), "-o", str(out), "--detector", "peaks", "--no-mcap"]) == 0
+    frames = json.loads((out / "summary.json").read_text())["frames"]
+    assert [f["stamp_ns"] for f in frames] == [f["stamp_ns"] for f in truth["frames"]]
+    assert all(-90 <= f["gps"]["latitude"] <= 90 and -180 <= f["gps"]["longitude"] <= 180 for f in frames)
+    assert not (out / "output.mcap").exists()

@@ -49,8 +49,9 @@ class ResultWriter:
         self._closed = False
 
     def add_frame(self, frame_index: int, stamp_ns: int, berries: Berries, figures: YieldFigures,
-                  messages: list[tuple[str, str, object]] = ()) -> None:
-        """Record one frame: its berries (csv rows), figures (summary) and output messages."""
+                  messages: list[tuple[str, str, object]] = (), extra: dict | None = None) -> None:
+        """Record one frame: its berries (csv rows), figures (summary, plus ``extra`` keys such
+        as the GPS fix) and output messages."""
         rgb_mm = berries.radius_rgb_m * 1000.0
         for i in range(len(berries)):
             x, y, z = berries.centres_m[i]
@@ -59,7 +60,7 @@ class ResultWriter:
                                 _fmt(berries.uv_color[i, 0], 2), _fmt(berries.uv_color[i, 1], 2),
                                 _fmt(berries.score[i], 4), berries.source[i]])
         self._csv_fh.flush()
-        self.frames.append({"frame": frame_index, "stamp_ns": int(stamp_ns), **figures.to_dict()})
+        self.frames.append({"frame": frame_index, "stamp_ns": int(stamp_ns), **figures.to_dict(), **(extra or {})})
         if self.bag is not None:
             for topic, msgtype, msg in messages:
                 self.bag.write(topic, msgtype, msg, stamp_ns)

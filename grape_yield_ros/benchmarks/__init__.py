@@ -34,6 +34,7 @@ from typing import Any, Callable, Iterable
 MODULES: tuple[str, ...] = (
     "registration",
     "peaks",
+    "pipeline",
 )
 
 NOT_INSTALLED = "anchor not installed: "

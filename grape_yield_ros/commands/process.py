@@ -68,7 +68,11 @@ def run(args) -> int:
                     frame = frame.replace(index=index)
                     result = pipeline.process(frame)
                     messages = [] if args.no_mcap else result_messages(types, result)
-                    writer.add_frame(index, frame.stamp_ns, result.berries, result.figures, messages)
+                    extra = {"bag": str(reader.path)}
+                    if "fix" in frame.extras:  # GPS tag of the capture (note10 /note10/fix)
+                        fix = frame.extras["fix"]
+                        extra["gps"] = {k: fix[k] for k in ("latitude", "longitude", "altitude")}
+                    writer.add_frame(index, frame.stamp_ns, result.berries, result.figures, messages, extra)
                     progress.step(f"{result.figures.berry_count} berries")
                     index += 1
             except BagError as exc:
