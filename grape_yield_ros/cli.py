@@ -39,7 +39,8 @@ def _load_commands():
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="grape-yield", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="grape-yield", description="Grape yield from a colour camera plus a "
+                                     "ToF depth camera: simulate, import, process and score bags; benchmarks.")
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for mod in _load_commands():
