@@ -21,6 +21,21 @@
       min_persistence_mm: 1.0
       noise_ref_depth_m: 0.3
       smooth_px: 5
+      method: convexity
+      convex_sigma_radii: 0.2
+      convex_min_sigma_px: 1.4
+      convex_step_sigmas: 0.5
+      convex_min_curvature: 0.3
+      convex_max_curvature: 12.0
+      convex_min_area: 0.08
+      convex_max_area: 2.0
+      convex_jump_radii: 0.5
+      convex_jump_slope: 7.0
+      convex_noise_sigmas: 0.5
+      convex_min_significance: 0.8
+      convex_min_isotropy: 0.3
+      convex_levels: 2
+      merge_radii: 1.0
       max_peaks: 2000
     edges:
       min_edge_distance_px: 7.0
@@ -28,9 +43,11 @@
       image_border_is_edge: true
       depth_jump_mm: 0.0
     autoencoder:
-      enabled: true
+      enabled: false
       model_path: ''
       mad_factor: 2.0
+      submap_radii: 1.4
+      depth_range_radii: 2.86
       submap_px: 20
       depth_range_mm: 20.0
     berry:

@@ -248,7 +248,10 @@ def test_detector_finds_isolated_spheres_with_3d_and_colour_points():
     depth, centres = _sphere_scene(rng)
     depth[depth > 0.5] = np.nan             # background out of range: spheres are islands
     fr = _frame(depth)
-    det = DepthBerryDetector(model_path=False)
+    from grape_yield_ros.core.params import PipelineParams
+
+    # the paper's method (persistence peaks + SDF); the default, convexity, is in test_depth_convexity.py
+    det = DepthBerryDetector(PipelineParams.defaults().replace(**{"peaks.method": "persistence"}), model_path=False)
     res = det.detect(fr)
     k = res.take(res.kept)
     assert len(k) == len(centres)
@@ -275,7 +278,8 @@ def test_edge_filter_drops_peaks_near_the_mask_edge():
     d = 0.30 + 0.000005 * ((xx - 50) ** 2 + (yy - 50) ** 2)     # one dome in the middle
     d = d - 0.006 * np.exp(-((xx - 85) ** 2 + (yy - 50) ** 2) / 16.0)   # a bump near the right
     d[:, 90:] = np.nan                                           # the mask edge 5 px from the bump
-    det = DepthBerryDetector(PipelineParams.defaults(), model_path=False)
+    pers = PipelineParams.defaults().replace(**{"peaks.method": "persistence"})
+    det = DepthBerryDetector(pers, model_path=False)
     res = det.detect(_frame(d))
     near = (np.abs(res.u - 85) <= 2) & (np.abs(res.v - 50) <= 2)
     assert near.any() and (res.reason[near] == "edge").all()
@@ -283,15 +287,17 @@ def test_edge_filter_drops_peaks_near_the_mask_edge():
     centre = (np.abs(res.u - 50) <= 1) & (np.abs(res.v - 50) <= 1)
     assert res.kept[centre].all()
     # the mm option: 2 mm at 0.3 m with f = 500 px is 3.3 px, so the bump survives
-    p2 = PipelineParams.defaults().replace(**{"edges.min_edge_distance_mm": 2.0})
+    p2 = pers.replace(**{"edges.min_edge_distance_mm": 2.0})
     res2 = DepthBerryDetector(p2, model_path=False).detect(_frame(d))
     near2 = (np.abs(res2.u - 85) <= 2) & (np.abs(res2.v - 50) <= 2)
     assert res2.kept[near2].any()
 
 
+@pytest.mark.parametrize("method", ["persistence", "convexity", "both"])
 @pytest.mark.parametrize("case", ["all_nan", "zero_conf", "constant", "one_by_one", "noise"])
-def test_detector_bad_inputs(case):
+def test_detector_bad_inputs(case, method):
     from grape_yield_ros.core.depth_berries import DepthBerryDetector, berries_from_peaks
+    from grape_yield_ros.core.params import PipelineParams
 
     rng = np.random.default_rng(0)
     conf = None
@@ -307,7 +313,10 @@ def test_detector_bad_inputs(case):
     else:   # pure noise: > 10,000 raw peaks
         d = 0.3 + 0.01 * rng.random((480, 640))
         assert len(persistence_peaks(d)) > 10000
-    det = DepthBerryDetector(model_path=False)
+    det = DepthBerryDetector(PipelineParams.defaults().replace(**{"peaks.method": method}), model_path=False)
+    from grape_yield_ros.core import convexity
+
+    convexity.warmup()          # numba compile time is not what this test bounds
     t = time.perf_counter()
     res = det.detect(_frame(d, conf))
     assert time.perf_counter() - t < 5.0

@@ -99,3 +99,12 @@ def test_sample_bag_frames_are_gps_tagged(tmp_path):
     assert [f["stamp_ns"] for f in frames] == [f["stamp_ns"] for f in truth["frames"]]
     assert all(-90 <= f["gps"]["latitude"] <= 90 and -180 <= f["gps"]["longitude"] <= 180 for f in frames)
     assert not (out / "output.mcap").exists()
+
+
+def test_autoencoder_switch(note10_bag, tmp_path):
+    bag, _, _ = note10_bag
+    for flag, expect in (([], None), (["--autoencoder"], "autoencoder.onnx")):
+        out = tmp_path / ("on" if flag else "off")
+        assert main(["process", str(bag), "-o", str(out), "--detector", "peaks", "--no-mcap"] + flag) == 0
+        used = json.loads((out / "summary.json").read_text())["config"]["autoencoder"]
+        assert (used is None) if expect is None else used.endswith(expect)

@@ -16,8 +16,11 @@ depth distinct (the anchors break ties differently; with distinct values all thr
 must agree exactly). The global maximum's persistence is infinite in theory and each
 implementation reports a different stand-in, so it is compared by position only.
 
-``depth_stage_ms``: confidence filter + peaks + SDF filter + 3D points + autoencoder,
-:meth:`DepthBerryDetector.detect` on the same map with holes and a confidence map.
+``depth_stage_ms``: the whole default depth stage, :meth:`DepthBerryDetector.detect` on the
+same map with holes and a confidence map: confidence filter + berry candidates
+(``peaks.method``: default the berry-scale convexity, core/convexity.py) + 3D points +
+autoencoder. ``depth_stage_both_ms`` / ``depth_stage_persistence_ms`` beside it: the same
+with ``peaks.method`` both / persistence (the paper's peaks + SDF).
 """
 
 from __future__ import annotations
@@ -225,12 +228,20 @@ def figures(quick: bool) -> list[dict]:
     det.detect(frame)
     res = det.detect(frame)
     t_stage = time_call(lambda: det.detect(frame), repeats=reps, warmup=2)
+    method = det.params.peaks.method
+    other = {}
+    for m in ("both", "persistence"):
+        d2 = DepthBerryDetector(PipelineParams.defaults().replace(**{"peaks.method": m}), calib,
+                                model_path=None if have_model else False)
+        d2.detect(frame)
+        other[f"depth_stage_{m}_ms"] = round(time_call(lambda: d2.detect(frame), repeats=max(10, reps // 4),
+                                                       warmup=1), 3)
     figs.append(figure("depth_stage_ms", t_stage, "ms", "—", note=(
-        "filter + 5x5 mean + peaks + SDF + 3D + autoencoder" if have_model else
-        "filter + 5x5 mean + peaks + SDF + 3D (no autoencoder model shipped)"),
+        f"filter + candidates (peaks.method {method}) + 3D + autoencoder" if have_model else
+        f"filter + candidates (peaks.method {method}) + 3D (no autoencoder model shipped)"),
         stages_ms={k: round(v, 3) for k, v in res.timings_ms.items()},
-        peaks_over_threshold=len(res), peaks_scored_by_autoencoder=int(np.sum(np.isfinite(res.ae_error))),
-        peaks_kept=res.n_kept, repeats=reps))
+        candidates=len(res), scored_by_autoencoder=int(np.sum(np.isfinite(res.ae_error))),
+        kept=res.n_kept, repeats=reps, **other))
     return figs
 
 

@@ -13,7 +13,8 @@ def add_arguments(p):
                    help="fused (default): YOLO + depth peaks; yolo: YOLO snapped to depth; peaks: depth only")
     p.add_argument("--calibration", metavar="YAML", help="calibration from `calibrate`; wins over the bag's")
     p.add_argument("--params-file", metavar="YAML", help="ROS --params-file with stage parameters")
-    p.add_argument("--autoencoder", metavar="ONNX", help="peak autoencoder model (default: the shipped one)")
+    p.add_argument("--autoencoder", nargs="?", const="", metavar="ONNX",
+                   help="switch the peak autoencoder on (autoencoder.enabled), with this model or the shipped one")
     p.add_argument("--no-autoencoder", action="store_true", help="switch the peak autoencoder off")
     p.add_argument("--no-mcap", action="store_true", help="do not write OUT/output.mcap")
     p.add_argument("--max-frames", type=int, default=0, metavar="N", help="stop after N frames (0: all)")
@@ -36,8 +37,11 @@ def run(args) -> int:
 
     log = logging.getLogger("grape-yield.process")
     params = load_params_file(args.params_file) if args.params_file else PipelineParams.defaults()
-    pipeline = Pipeline(params, detector=args.detector,
-                        autoencoder=False if args.no_autoencoder else args.autoencoder)
+    if args.autoencoder is not None:
+        params = params.replace(**{"autoencoder.enabled": True, "autoencoder.model_path": args.autoencoder})
+    if args.no_autoencoder:
+        params = params.replace(**{"autoencoder.enabled": False})
+    pipeline = Pipeline(params, detector=args.detector)
     if pipeline.depth.autoencoder is not None:
         log.info("peak autoencoder: %s", pipeline.depth.autoencoder.path)
     else:

@@ -55,5 +55,6 @@ def run(args) -> int:
                      extra={"frames": stats["frames"], "bags": [str(b) for b in args.bags],
                             "max_depth_m": params.depth_filter.max_depth_m,
                             "min_persistence_mm": params.peaks.min_persistence_mm,
-                            "min_edge_distance_px": params.edges.min_edge_distance_px})
+                            "min_edge_distance_px": params.edges.min_edge_distance_px,
+                            "method": params.peaks.method, "prior_radius_mm": params.berry.prior_radius_mm})
     return 0

@@ -15,6 +15,19 @@ convention (``cv2.INTER_LINEAR``), done as ``A @ x @ A.T`` with a fixed (32, S) 
 that a whole batch is one matrix product. It is an input feature, not a depth, so
 interpolating across an edge invents no geometry.
 
+Scale-normalised sub-maps (models whose metadata has ``submap_radii``)
+----------------------------------------------------------------------
+The paper's 20 px window and 20 mm depth range fit its geometry (Note 10+, berries at
+~0.2-0.3 m: 20 px is 1.4 berry radii at 0.25 m). At another distance or focal length a
+fixed pixel window sees a different part of the berry (an Azure Kinect berry at 0.6 m is
+~6 px in radius), so these models take the window in *berry radii*: side
+``submap_radii * r_px`` with ``r_px = R f / z`` (R the prior radius, z the peak's depth),
+sampled at 32 x 32 points (nearest pixel: no depth is interpolated), and depth in radii::
+
+    x = clip((depth - depth_peak) / (depth_range_radii * R), 0, 1)
+
+so the same berry at any distance gives the same input (``extract_submaps_scaled``).
+
 Model file
 ----------
 ONNX, input ``submap`` float32 (N, 1, 32, 32), output ``reconstruction`` of the same
@@ -40,6 +53,10 @@ INPUT_PX = 32
 DEFAULT_MODEL = Path(__file__).resolve().parent.parent / "models" / "autoencoder.onnx"
 NORMALISATION = ("x = clip((depth - depth_peak) / depth_range_mm, 0, 1); invalid or outside the image = 1; "
                  "window rows v-S/2..v+S/2-1, cols u-S/2..u+S/2-1; bilinear (cv2.INTER_LINEAR convention) S -> 32")
+
+NORMALISATION_SCALED = ("window side submap_radii * r_px, r_px = prior_radius * f / z_peak, 32x32 nearest samples at "
+                        "centre + side * ((i + 0.5) / 32 - 0.5); x = clip((depth - z_peak) / (depth_range_radii * "
+                        "prior_radius), 0, 1); invalid or outside the image = 1")
 
 
 def resize_matrix(n_in: int, n_out: int = INPUT_PX) -> np.ndarray:
@@ -85,6 +102,39 @@ def extract_submaps(depth_m: np.ndarray, u: np.ndarray, v: np.ndarray, submap_px
     A = resize_matrix(submap_px, input_px)
     out = A[None] @ x @ A.T[None]                            # (N, 32, 32)
     return out[:, None].astype(np.float32)
+
+
+def extract_submaps_scaled(depth_m: np.ndarray, u: np.ndarray, v: np.ndarray, z_ref_m: np.ndarray,
+                           focal_px: float, radius_m: float, submap_radii: float = 1.4,
+                           depth_range_radii: float = 2.86, input_px: int = INPUT_PX) -> np.ndarray:
+    """Scale-normalised sub-maps (N, 1, input_px, input_px) float32 in [0, 1] (module docstring).
+
+    ``depth_m`` (H, W) metres NaN-invalid; ``u``, ``v`` (N,) depth pixels (float ok) of the
+    window centres; ``z_ref_m`` (N,) the reference depth (the peak's); ``focal_px`` the depth
+    camera's focal length; ``radius_m`` the berry radius the window is scaled to.
+    """
+    d = np.asarray(depth_m, dtype=np.float32)
+    u = np.asarray(u, dtype=np.float64).ravel()
+    v = np.asarray(v, dtype=np.float64).ravel()
+    z = np.asarray(z_ref_m, dtype=np.float64).ravel()
+    n = u.size
+    if n == 0:
+        return np.zeros((0, 1, input_px, input_px), np.float32)
+    H, W = d.shape
+    with np.errstate(invalid="ignore", divide="ignore"):
+        side = submap_radii * radius_m * float(focal_px) / z                 # (N,) px
+    g = (np.arange(input_px) + 0.5) / input_px - 0.5                        # (32,) in (-0.5, 0.5)
+    cols = np.rint(u[:, None] + side[:, None] * g[None, :])
+    rows = np.rint(v[:, None] + side[:, None] * g[None, :])
+    cok = np.isfinite(cols) & (cols >= 0) & (cols < W)
+    rok = np.isfinite(rows) & (rows >= 0) & (rows < H)
+    ci = np.where(cok, cols, 0).astype(np.intp)
+    ri = np.where(rok, rows, 0).astype(np.intp)
+    win = d[ri[:, :, None], ci[:, None, :]]                                  # (N, 32, 32)
+    win = np.where(rok[:, :, None] & cok[:, None, :], win, np.nan)
+    x = (win - z[:, None, None].astype(np.float32)) / np.float32(depth_range_radii * radius_m)
+    x = np.where(np.isfinite(x), np.clip(x, 0.0, 1.0), np.float32(1.0)).astype(np.float32)
+    return x[:, None]
 
 
 @dataclass(frozen=True)
@@ -152,19 +202,46 @@ class PeakAutoencoder:
         r = self.reconstruct(x)
         return np.mean((r.astype(np.float64) - x) ** 2, axis=(1, 2, 3))
 
-    def score_peaks(self, depth_m: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """(N,) MSE of the sub-maps around peaks (u, v) of ``depth_m`` (metres, NaN-invalid)."""
-        x = extract_submaps(depth_m, u, v, self.info.submap_px, self.info.depth_range_mm, self.info.input_px)
+    @property
+    def scale_normalised(self) -> bool:
+        """True for models trained on :func:`extract_submaps_scaled` inputs (metadata ``submap_radii``)."""
+        return "submap_radii" in self.info.metadata
+
+    def submaps(self, depth_m: np.ndarray, u: np.ndarray, v: np.ndarray, *, depth_ref_m=None,
+                focal_px: float = float("nan"), radius_m: float = 0.007) -> np.ndarray:
+        """The model's input for windows at (u, v) of ``depth_m``: scale-normalised (needs
+        ``focal_px`` and ``depth_ref_m``, default the map's depth at (u, v)) or fixed-pixel."""
+        if self.scale_normalised:
+            md = self.info.metadata
+            if depth_ref_m is None:
+                depth_ref_m = np.asarray(depth_m)[np.asarray(v, np.intp), np.asarray(u, np.intp)]
+            return extract_submaps_scaled(depth_m, u, v, depth_ref_m, focal_px, radius_m,
+                                          float(md["submap_radii"]), float(md["depth_range_radii"]),
+                                          self.info.input_px)
+        return extract_submaps(depth_m, u, v, self.info.submap_px, self.info.depth_range_mm, self.info.input_px)
+
+    def score_peaks(self, depth_m: np.ndarray, u: np.ndarray, v: np.ndarray, *, depth_m_ref=None,
+                    focal_px: float = float("nan"), radius_m: float = 0.007, **kw) -> np.ndarray:
+        """(N,) MSE of the sub-maps around peaks (u, v) of ``depth_m`` (metres, NaN-invalid);
+        scale-normalised models also need ``focal_px`` (depth camera) and use ``depth_m_ref``
+        (N,) as each window's reference depth (default: the map at (u, v))."""
+        ref = kw.pop("depth_ref_m", depth_m_ref)
+        x = self.submaps(depth_m, u, v, depth_ref_m=ref, focal_px=focal_px, radius_m=radius_m)
         return self.mse(x)
 
 
 def metadata_dict(*, submap_px: int, depth_range_mm: float, mse_median: float, mse_mad: float, mad_factor: float,
-                  training_command: str, n_train: int, extra: dict | None = None) -> dict[str, str]:
+                  training_command: str, n_train: int, extra: dict | None = None, submap_radii: float = 0.0,
+                  depth_range_radii: float = 0.0) -> dict[str, str]:
     """The metadata strings stored in the ONNX file (see module docstring)."""
     md = {"submap_px": str(int(submap_px)), "input_px": str(INPUT_PX), "depth_range_mm": repr(float(depth_range_mm)),
           "mse_median": repr(float(mse_median)), "mse_mad": repr(float(mse_mad)), "mad_factor": repr(float(mad_factor)),
           "threshold": repr(float(mse_median + mad_factor * mse_mad)), "normalisation": NORMALISATION,
           "training_command": training_command, "n_train": str(int(n_train))}
+    if submap_radii > 0:
+        md["submap_radii"] = repr(float(submap_radii))
+        md["depth_range_radii"] = repr(float(depth_range_radii))
+        md["normalisation"] = NORMALISATION_SCALED
     if extra:
         md["extra"] = json.dumps(extra, sort_keys=True)
     return md

@@ -1,14 +1,24 @@
 """Berries from the ToF depth alone (paper s.3 and s.4.1.2): the depth stage of the pipeline.
 
-filter (confidence, range) -> 5x5 NaN-aware mean -> persistence peaks (threshold
-``peaks.min_persistence_mm``, grown as (z / ``peaks.noise_ref_depth_m``)^2 beyond that
-depth, as ToF noise grows) -> SDF edge filter on the unsmoothed valid mask -> at most
-``peaks.max_peaks`` -> autoencoder outlier test -> 3D points in the depth optical frame
-(eq. 1) -> colour pixels (eq. 2-4) -> berry centres (eq. 9-10, prior radius).
+filter (confidence / IR amplitude, range) -> berry candidates by ``peaks.method``:
 
-Every peak found (above the persistence threshold) is returned with the reason it was
-kept or not, so that callers (``process``, ``make-dataset``, the ROS node, the
-benchmarks) can show and count each stage.
+* ``persistence`` (the paper): 5x5 NaN-aware mean -> persistence peaks (threshold
+  ``peaks.min_persistence_mm``, grown as (z / ``peaks.noise_ref_depth_m``)^2 beyond that
+  depth, as ToF noise grows) -> SDF edge filter on the unsmoothed valid mask (7 px, or
+  ``edges.min_edge_distance_mm`` turned into px by depth);
+* ``convexity`` (default; :mod:`.convexity`): berry-convex regions of the depth at the
+  scale of a berry at each pixel's depth (r_px = prior radius * f / z), tested against
+  the local depth noise, for area and for isotropy; one sphere centre per region. Finds
+  the berries whose apex is hidden, and refuses leaves, canes, netting;
+* ``both``: the persistence peaks that lie in a berry-convex region, plus the regions no
+  kept peak explains;
+
+-> at most ``peaks.max_peaks`` -> autoencoder outlier test (scale-normalised sub-maps for
+models that carry ``submap_radii``) -> 3D points in the depth optical frame (eq. 1) ->
+colour pixels (eq. 2-4) -> berry centres (eq. 9-10, prior radius).
+
+Every candidate found is returned with the reason it was kept or not, so that callers
+(``process``, ``make-dataset``, the ROS node, the benchmarks) can show and count each stage.
 """
 
 from __future__ import annotations
@@ -16,10 +26,12 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from .autoencoder import PeakAutoencoder
 from .berries import Berries, centres_from_surface_points
+from .convexity import convex_berries
 from .depth_filter import filter_frame, smooth_depth
 from .params import PipelineParams
 from .peaks import PersistencePeaks, significant_peaks
@@ -41,9 +53,17 @@ class DepthPeaks:
       dropped by the edge filter first).
     * ``ae_threshold``: float, the MSE above which a peak is an outlier (NaN: no model).
     * ``kept`` (N,) bool: passed every enabled filter.
-    * ``reason`` (N,) <U8: ``"kept"``, ``"edge"``, ``"ae"`` or ``"cap"`` (beyond max_peaks).
+    * ``reason`` (N,) <U8: ``"kept"``, ``"edge"``, ``"flat"`` (a persistence peak whose pixel is
+      not berry-convex, ``peaks.method = both``), ``"dup"`` (a convex region whose centre a kept
+      peak already explains), ``"ae"`` or ``"cap"`` (beyond max_peaks).
+    * ``source`` (N,) <U11: ``"persistence"`` (a persistence peak: ``u, v`` its pixel,
+      ``points_d`` the peak's surface point) or ``"convexity"`` (a berry-convex region,
+      :mod:`.convexity`: ``u, v`` its sphere centre's pixel, ``points_d`` the point of the
+      fitted sphere nearest the camera on the centre's ray, ``persistence_mm`` the region's
+      depth range, ``edge_distance_px`` NaN).
     * ``points_d`` (N, 3) float64: the peak's 3D point in the depth optical frame (m).
-    * ``uv_color`` (N, 2) float64: that point in full-resolution colour pixels (NaN if behind).
+    * ``uv_color`` (N, 2) float64: that point (convexity entries: the fitted sphere's centre) in
+      full-resolution colour pixels (NaN if behind).
     * ``filtered_depth`` (H, W) float32: the confidence/range-filtered depth (NaN removed).
     * ``smoothed_depth`` (H, W) float32: its NaN-aware box mean, on which the peaks, their
       depth and the autoencoder sub-maps are taken.
@@ -65,6 +85,11 @@ class DepthPeaks:
     filtered_depth: np.ndarray | None = None
     smoothed_depth: np.ndarray | None = None
     timings_ms: dict = field(default_factory=dict)
+    source: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.source is None:
+            self.source = np.full(self.u.shape[0], "persistence", dtype="<U11")
 
     def __len__(self) -> int:
         return int(self.u.shape[0])
@@ -74,7 +99,8 @@ class DepthPeaks:
         return DepthPeaks(self.u[sel], self.v[sel], self.depth_m[sel], self.persistence_mm[sel],
                           self.edge_distance_px[sel], self.edge_threshold_px[sel], self.ae_error[sel],
                           self.ae_threshold, self.kept[sel], self.reason[sel], self.points_d[sel],
-                          self.uv_color[sel], self.filtered_depth, self.smoothed_depth, dict(self.timings_ms))
+                          self.uv_color[sel], self.filtered_depth, self.smoothed_depth, dict(self.timings_ms),
+                          self.source[sel])
 
     @property
     def n_kept(self) -> int:
@@ -120,25 +146,48 @@ class DepthBerryDetector:
         self.params = params or PipelineParams.defaults()
         self.calibration = calibration
         ae = self.params.autoencoder
+        self._ray_cache: dict = {}
         self.autoencoder: PeakAutoencoder | None = None
         if ae.enabled and model_path is not False:
             self.autoencoder = PeakAutoencoder(model_path or ae.model_path or None)
 
-    def detect_depth(self, depth_m: np.ndarray, calibration: Calibration | None = None) -> DepthPeaks:
-        """Peaks of an already filtered depth map (H, W) float32 metres, NaN = invalid.
+    def _rays(self, cam: CameraModel) -> np.ndarray | None:
+        """(2, H, W) float32 undistorted normalised rays of every depth pixel (cached per camera)."""
+        if not (self.params.registration.apply_distortion and cam.has_distortion):
+            return None
+        key = (cam.width, cam.height, tuple(np.asarray(cam.K).ravel()), tuple(np.asarray(cam.D).ravel()))
+        hit = self._ray_cache.get(key)
+        if hit is None:
+            vv, uu = np.mgrid[0:cam.height, 0:cam.width]
+            pts = backproject(uu.ravel(), vv.ravel(), 1.0, cam, True)
+            hit = pts[:, :2].T.reshape(2, cam.height, cam.width).astype(np.float32)
+            self._ray_cache = {key: hit}
+        return hit
 
-        The map is smoothed (``peaks.smooth_px``) for the peaks and the autoencoder; the
-        edge filter uses the unsmoothed valid mask (the paper's binary map).
+    def detect_depth(self, depth_m: np.ndarray, calibration: Calibration | None = None) -> DepthPeaks:
+        """Berry candidates of an already filtered depth map (H, W) float32 metres, NaN = invalid.
+
+        ``peaks.method``: the paper's persistence peaks (on the ``peaks.smooth_px`` mean, edge
+        filter on the unsmoothed valid mask), berry-convex regions (:mod:`.convexity`), or
+        both (the peaks that are berry-convex at their pixel, plus the convex regions whose
+        centre no kept peak explains). Convexity needs the calibration (the focal length
+        turns the berry radius into pixels); without one only persistence peaks are found.
         """
         calib = calibration or self.calibration
         depth_m = np.asarray(depth_m, dtype=np.float32)
-        t0 = time.perf_counter()
-        smooth = smooth_depth(depth_m, self.params.peaks.smooth_px)
         pp = self.params.peaks
-        pk = significant_peaks(smooth, pp.min_persistence_mm)
-        if pp.noise_ref_depth_m > 0 and len(pk):
-            scale = np.maximum(1.0, (pk.depth_m.astype(np.float64) / pp.noise_ref_depth_m) ** 2)
-            pk = pk.take(pk.persistence_mm >= pp.min_persistence_mm * scale)
+        R = self.params.berry.prior_radius_mm / 1000.0
+        use_pers = pp.method in ("persistence", "both") or calib is None
+        use_cvx = pp.method in ("convexity", "both") and calib is not None
+        t0 = time.perf_counter()
+        smooth = smooth_depth(depth_m, pp.smooth_px)
+        if use_pers:
+            pk = significant_peaks(smooth, pp.min_persistence_mm)
+            if pp.noise_ref_depth_m > 0 and len(pk):
+                scale = np.maximum(1.0, (pk.depth_m.astype(np.float64) / pp.noise_ref_depth_m) ** 2)
+                pk = pk.take(pk.persistence_mm >= pp.min_persistence_mm * scale)
+        else:
+            pk = PersistencePeaks.empty()
         t1 = time.perf_counter()
         n = len(pk)
         ep = self.params.edges
@@ -148,35 +197,82 @@ class DepthBerryDetector:
         else:
             dist = np.zeros(0, np.float32)
         focal = np.nan
+        cam = None
         if calib is not None:
             cam = _depth_camera_for(calib, depth_m.shape)
             focal = 0.5 * (cam.fx + cam.fy)
         thr = edge_threshold_px(pk.depth_m, focal, ep)
         reason = np.full(n, "kept", dtype="<U8")
         reason[~(dist >= thr)] = "edge"
-        ok = np.flatnonzero(reason == "kept")
-        if ok.size > self.params.peaks.max_peaks:       # strongest first already
-            reason[ok[self.params.peaks.max_peaks:]] = "cap"
-            ok = ok[:self.params.peaks.max_peaks]
         t2 = time.perf_counter()
-        ae_err = np.full(n, np.nan)
-        ae_thr = float("nan")
-        if self.autoencoder is not None:
-            ae_thr = self.autoencoder.info.threshold(self.params.autoencoder.mad_factor)
-            if ok.size:
-                ae_err[ok] = self.autoencoder.score_peaks(smooth, pk.u[ok], pk.v[ok])
-                reason[ok[~(ae_err[ok] <= ae_thr)]] = "ae"
-        t3 = time.perf_counter()
         if calib is not None:
             pts, uv = peak_points(pk.u, pk.v, pk.depth_m, calib, self.params.registration.apply_distortion,
                                   depth_m.shape)
         else:
             pts, uv = np.full((n, 3), np.nan), np.full((n, 2), np.nan)
+        u, v, dep, pers = pk.u, pk.v, pk.depth_m, pk.persistence_mm
+        source = np.full(n, "persistence", dtype="<U11")
+        edge_d = dist.astype(np.float32)
+        if use_cvx:
+            cb = convex_berries(depth_m, cam.fx, cam.fy, cam.cx, cam.cy, R, sigma_radii=pp.convex_sigma_radii,
+                                jump_radii=pp.convex_jump_radii, jump_slope=pp.convex_jump_slope,
+                                min_curvature_ratio=pp.convex_min_curvature,
+                                max_curvature_ratio=pp.convex_max_curvature, min_area_ratio=pp.convex_min_area,
+                                max_area_ratio=pp.convex_max_area, merge_radii=pp.merge_radii,
+                                threshold_levels=pp.convex_levels, noise_sigmas=pp.convex_noise_sigmas,
+                                min_significance=pp.convex_min_significance,
+                                min_sigma_px=pp.convex_min_sigma_px, min_isotropy=pp.convex_min_isotropy,
+                                step_sigmas=pp.convex_step_sigmas, want_mask=n > 0,
+                                rays=self._rays(cam))
+            m = len(cb)
+            ccen = cb.centres_m
+            creason = np.full(m, "kept", dtype="<U8")
+            if n:
+                # a persistence peak must lie in a berry-sized convex region (leaves, netting knots,
+                # canes do not): within one pixel of the regions that passed the convexity tests
+                near = cv2.dilate(cb.berry_mask.view(np.uint8), np.ones((3, 3), np.uint8))
+                flat = near[pk.v, pk.u] == 0
+                reason[(reason == "kept") & flat] = "flat"
+                ok_p = reason == "kept"
+                if m and ok_p.any():
+                    pc = centres_from_surface_points(pts[ok_p], R)
+                    dd = np.linalg.norm(ccen[:, None, :] - pc[None], axis=2)
+                    creason[np.nanmin(dd, axis=1) < pp.merge_radii * R] = "dup"
+            with np.errstate(invalid="ignore", divide="ignore"):
+                ray = ccen / np.linalg.norm(ccen, axis=1, keepdims=True)
+            apex = ccen - R * ray
+            cuv, _ = project(ccen @ calib.R.T + calib.T, calib.color, self.params.registration.apply_distortion)
+            duv, _ = project(ccen, cam, self.params.registration.apply_distortion)
+            H, W = depth_m.shape
+            cu = np.clip(np.nan_to_num(np.rint(duv[:, 0]), nan=0), 0, W - 1).astype(np.int32)
+            cvv = np.clip(np.nan_to_num(np.rint(duv[:, 1]), nan=0), 0, H - 1).astype(np.int32)
+            u, v = np.concatenate([u, cu]), np.concatenate([v, cvv])
+            dep = np.concatenate([dep, apex[:, 2].astype(np.float32)])
+            pers = np.concatenate([pers, cb.cap_mm])
+            edge_d = np.concatenate([edge_d, np.full(m, np.nan, np.float32)])
+            thr = np.concatenate([thr, np.zeros(m)])
+            reason = np.concatenate([reason, creason])
+            pts, uv = np.concatenate([pts, apex]), np.concatenate([uv, cuv])
+            source = np.concatenate([source, np.full(m, "convexity", dtype="<U11")])
+        ok = np.flatnonzero(reason == "kept")
+        if ok.size > pp.max_peaks:       # strongest first already
+            reason[ok[pp.max_peaks:]] = "cap"
+            ok = ok[:pp.max_peaks]
+        t3 = time.perf_counter()
+        N = reason.size
+        ae_err = np.full(N, np.nan)
+        ae_thr = float("nan")
+        if self.autoencoder is not None:
+            ae_thr = self.autoencoder.info.threshold(self.params.autoencoder.mad_factor)
+            if ok.size:
+                ae_err[ok] = self.autoencoder.score_peaks(smooth, u[ok], v[ok], depth_ref_m=dep[ok], focal_px=focal,
+                                                          radius_m=R)
+                reason[ok[~(ae_err[ok] <= ae_thr)]] = "ae"
         t4 = time.perf_counter()
-        return DepthPeaks(pk.u, pk.v, pk.depth_m, pk.persistence_mm, dist.astype(np.float32), thr, ae_err, ae_thr,
-                          reason == "kept", reason, pts, uv, depth_m, smooth,
-                          {"peaks": 1e3 * (t1 - t0), "sdf": 1e3 * (t2 - t1), "autoencoder": 1e3 * (t3 - t2),
-                           "points": 1e3 * (t4 - t3)})
+        return DepthPeaks(u, v, dep, pers, edge_d, thr, ae_err, ae_thr, reason == "kept", reason, pts, uv,
+                          depth_m, smooth,
+                          {"peaks": 1e3 * (t1 - t0), "sdf": 1e3 * (t2 - t1), "convexity": 1e3 * (t3 - t2),
+                           "autoencoder": 1e3 * (t4 - t3)}, source)
 
     def detect(self, frame: Frame) -> DepthPeaks:
         """Filter the frame's depth by confidence (or IR) and range, then :meth:`detect_depth`."""

@@ -178,6 +178,49 @@ class PeakParams(StageParams):
     smooth_px: int = param(5, "NaN-aware box mean (this many px square) of the filtered depth before the peaks, "
                               "as findpeaks denoises by default; the paper's 5x5 window (s.4.4). 1 = off",
                            lo=1, hi=31, unit="px")
+    method: str = param("convexity", "berry candidates: 'persistence' (the paper's peaks + SDF edge filter), 'convexity' "
+                                "(berry-convex regions of the depth, core/convexity.py: also finds berries whose apex "
+                                "is hidden) or 'both' (persistence peaks that are berry-convex at their pixel, plus "
+                                "convex regions no peak explains)", choices=("persistence", "convexity", "both"))
+    convex_sigma_radii: float = param(0.2, "convexity: smoothing scale as a fraction of the expected berry radius in "
+                                            "px at each pixel's depth (r_px = berry.prior_radius_mm * f / z)",
+                                      lo=0.05, hi=2.0)
+    convex_min_sigma_px: float = param(1.4, "convexity: the smoothing is at least this many px (a second difference "
+                                            "needs a few pixels of support, however small the berry)", lo=0.5, hi=20.0,
+                                       unit="px")
+    convex_step_sigmas: float = param(0.5, "convexity: second differences with a step of this x sigma px, on the "
+                                           "depth smoothed by this x sigma (1 px steps on the sigma-smoothed map where "
+                                           "the step rounds to 1): the same scale, half the biased band along "
+                                           "silhouettes and occlusions", lo=0.05, hi=1.0)
+    convex_min_curvature: float = param(0.3, "convexity: a pixel is berry-convex when its smaller principal "
+                                             "curvature is at least this / prior radius (a sphere of the prior "
+                                             "radius: 1; a leaf or a cane: ~0)", lo=0.0, hi=10.0)
+    convex_max_curvature: float = param(12.0, "convexity: ... and its mean curvature at most this / prior radius "
+                                              "(ToF scattering sharpens berry caps, paper Fig. 6)", lo=0.1, hi=100.0)
+    convex_min_area: float = param(0.08, "convexity: smallest convex region, as a fraction of the expected berry disk "
+                                         "pi r_px^2", lo=0.0, hi=10.0)
+    convex_max_area: float = param(2.0, "convexity: largest convex region, fraction of pi r_px^2 (larger: not one "
+                                        "berry)", lo=0.1, hi=100.0)
+    convex_jump_radii: float = param(0.5, "convexity: a step between 4-neighbours larger than this many prior radii "
+                                          "(and than convex_jump_slope pixel pitches) cuts the surface (occlusions, "
+                                          "strings in front of leaves)", lo=0.05, hi=10.0)
+    convex_jump_slope: float = param(7.0, "convexity: ... the step a surface at this slope (dz/dx; 7 = 82 deg) gives "
+                                          "over one pixel pitch z / f; keeps steep berry rims, and follows the pitch "
+                                          "at range", lo=0.0, hi=100.0)
+    convex_noise_sigmas: float = param(0.5, "convexity: a pixel's curvature counts only where it is at least this many "
+                                            "standard deviations of the curvature its local depth noise gives (range- "
+                                            "and amplitude-aware: ToF noise grows with range, falls with amplitude)",
+                                       lo=0.0, hi=100.0)
+    convex_min_significance: float = param(0.8, "convexity: a region's mean curvature over its noise standard deviation "
+                                                "(given its number of independent samples) must be at least this",
+                                           lo=0.0, hi=1000.0)
+    convex_min_isotropy: float = param(0.3, "convexity: a region's mean smaller over mean larger principal curvature "
+                                            "must be at least this (a sphere: 1; a cane or a leaf fold, convex one way "
+                                            "only: ~0)", lo=0.0, hi=1.0)
+    convex_levels: int = param(2, "convexity: regions are taken at thresholds convex_min_curvature * 2^k, k < this "
+                                  "(touching berries joined at the lowest come apart higher)", lo=1, hi=6)
+    merge_radii: float = param(1.0, "candidates whose sphere centres are closer than this many prior radii are one "
+                                    "berry", lo=0.0, hi=5.0)
     max_peaks: int = param(2000, "keep at most this many peaks (the most persistent) after the edge filter, which "
                                  "bounds the autoencoder's work on pathological maps", lo=1, hi=1000000)
 
@@ -200,10 +243,21 @@ class EdgeParams(StageParams):
 @dataclass(frozen=True)
 class AutoencoderParams(StageParams):
     SECTION: ClassVar[str] = "autoencoder"
-    enabled: bool = param(True, "reject peaks whose autoencoder reconstruction error is an outlier (paper s.4.1.2)")
+    enabled: bool = param(False, "reject candidates whose autoencoder reconstruction error is an outlier (paper "
+                                 "s.4.1.2). It raises the precision of peaks.method=persistence (the paper's "
+                                 "method: 0.973 -> 0.992 on note10 and 0.145 -> 0.963 on Azure field frames) but "
+                                 "with the default convexity method, whose precision is already ~1.0, it only "
+                                 "costs recall (0.757 -> 0.554), so it is off by default")
     model_path: str = param("", "ONNX autoencoder; empty = the model shipped in grape_yield_ros/models/autoencoder.onnx")
     mad_factor: float = param(2.0, "outlier if MSE > median + mad_factor * MAD of the training MSEs (paper: 2)",
                               lo=0.0, hi=100.0)
+    submap_radii: float = param(1.4, "training: side of the sub-map around each candidate in expected berry radii "
+                                     "(r_px = berry.prior_radius_mm * f / z), sampled at 32x32: the paper's 20 px at its "
+                                     "geometry (Note 10+, f ~ 512 px, 0.25 m: r_px = 14.3). 0 = the paper's fixed "
+                                     "submap_px window; at run time the model's metadata wins", lo=0.0, hi=20.0)
+    depth_range_radii: float = param(2.86, "training: sub-map depths behind the candidate are scaled by this many "
+                                           "prior radii to 0..1 (the paper's 20 mm range is 2.86 x 7 mm); at run time "
+                                           "the model's metadata wins", lo=0.1, hi=100.0)
     submap_px: int = param(20, "training: side of the depth sub-map around each peak (paper: 20); at run time the "
                                "model's metadata wins", lo=4, hi=128, unit="px")
     depth_range_mm: float = param(20.0, "training: sub-map depths behind the peak are scaled by this to 0..1 "

@@ -159,18 +159,22 @@ def to_onnx(model, path, metadata: dict[str, str]) -> None:
 
 
 def submaps_from_bags(bags, params, *, max_frames: int | None = None, calibration=None) -> tuple[np.ndarray, dict]:
-    """Sub-maps of the peaks that pass the filter, persistence and edge stages (no autoencoder).
+    """Sub-maps of the berry candidates that pass every stage but the autoencoder.
 
     ``bags``: paths readable by :class:`~grape_yield_ros.bag.reader.FrameReader`;
-    ``params``: :class:`~grape_yield_ros.core.params.PipelineParams`. Returns
-    ((N, 1, 32, 32) float32, stats dict).
+    ``params``: :class:`~grape_yield_ros.core.params.PipelineParams`. With
+    ``autoencoder.submap_radii > 0`` the sub-maps are scale-normalised
+    (:func:`~grape_yield_ros.core.autoencoder.extract_submaps_scaled`: window and depth range in
+    berry radii, so bags of different cameras and distances can be pooled), else the
+    paper's fixed ``submap_px`` window. Returns ((N, 1, 32, 32) float32, stats dict).
     """
     from ..bag.reader import FrameReader
-    from ..core.autoencoder import extract_submaps
-    from ..core.depth_berries import DepthBerryDetector
+    from ..core.autoencoder import extract_submaps, extract_submaps_scaled
+    from ..core.depth_berries import DepthBerryDetector, _depth_camera_for
 
     det = DepthBerryDetector(params, calibration, model_path=False)
     ae = params.autoencoder
+    R = params.berry.prior_radius_mm / 1000.0
     chunks, frames, peaks = [], 0, 0
     for bag in bags:
         reader = FrameReader(bag, params=params.ingest, calibration=calibration)
@@ -179,7 +183,12 @@ def submaps_from_bags(bags, params, *, max_frames: int | None = None, calibratio
                 break
             res = det.detect(frame)
             k = res.take(res.kept)
-            chunks.append(extract_submaps(res.smoothed_depth, k.u, k.v, ae.submap_px, ae.depth_range_mm))
+            if ae.submap_radii > 0:
+                cam = _depth_camera_for(calibration or frame.calibration, res.smoothed_depth.shape)
+                chunks.append(extract_submaps_scaled(res.smoothed_depth, k.u, k.v, k.depth_m, 0.5 * (cam.fx + cam.fy),
+                                                     R, ae.submap_radii, ae.depth_range_radii))
+            else:
+                chunks.append(extract_submaps(res.smoothed_depth, k.u, k.v, ae.submap_px, ae.depth_range_mm))
             frames += 1
             peaks += len(k)
     x = np.concatenate(chunks) if chunks else np.zeros((0, 1, INPUT_PX, INPUT_PX), np.float32)
@@ -200,6 +209,7 @@ def train_and_export(submaps: np.ndarray, out_path, *, params, training_command:
     med, mad, thr = mad_threshold(mse, ae.mad_factor)
     md = metadata_dict(submap_px=ae.submap_px, depth_range_mm=ae.depth_range_mm, mse_median=med, mse_mad=mad,
                        mad_factor=ae.mad_factor, training_command=training_command, n_train=submaps.shape[0],
+                       submap_radii=ae.submap_radii, depth_range_radii=ae.depth_range_radii,
                        extra=dict(extra or {}, epochs=epochs, seed=seed,
                                   outlier_fraction=float(np.mean(mse > thr))))
     to_onnx(model, out_path, md)

@@ -1,0 +1,572 @@
+"""Berry-scale convexity of a depth map: berries whose apex is hidden (paper s.3's missed berries).
+
+The persistence peaks (paper s.3) find a berry only where its apex - the point nearest
+the camera - is visible: a berry half hidden behind a neighbour has no local depth
+minimum, so it is missed (the paper: "the centres of those grapes were occluded").
+The visible part of such a berry is still a piece of a near-spherical cap of radius
+4-10 mm: curved *towards the camera in every direction* with both principal curvatures
+about 1/R. The physical differences this module uses:
+
+* leaves are nearly flat at berry scale (principal curvatures << 1/R);
+* canes, rachis and pedicels are cylinders: convex in one direction only (the smaller
+  principal curvature is ~0);
+* netting strings are far narrower than a berry and stand in front of the background
+  with a large depth step; the surface is cut at such steps (see below), so a string
+  gives no berry-sized surface at all;
+* between two touching berries the surface folds (a concave crease or a step), so the
+  convex regions of neighbouring berries come apart, one region per berry.
+
+Algorithm (all sizes follow the expected berry radius in pixels at each pixel's depth,
+``r_px = R f / z``, so the same scene at another distance gives the same berries):
+
+1. Cut the surface at depth steps: a pixel whose 4-neighbour differs by more than both
+   ``jump_radii * R`` and ``jump_slope`` pixel pitches (``z / f``) is dropped (occlusion
+   boundaries, strings in front of leaves; the pitch term keeps steep berry rims at range).
+2. Scale levels ``r_px = 3 * 2^(3 l / 4)`` px; a pixel belongs to the level nearest its
+   own ``r_px`` (none below 2.3 px: too small to measure). For each level present:
+   NaN-aware smoothing (normalised convolution, two box passes ~ a Gaussian of
+   ``sigma = max(sigma_radii * r_px, min_sigma_px)``, corrected to first order where the
+   window is one-sided), over the level's bounding box only.
+3. At each pixel, from its level's smoothed map: slopes and second differences (step
+   ``step_sigmas * sigma`` px, on a map smoothed by that much) in metric units (pixel
+   pitch ``z / f``), then the principal curvatures of the surface
+   ``z(X, Y)`` (first and second fundamental forms of the Monge patch) - exactly
+   ``1/R`` on a sphere of radius R, whatever the slope.
+4. Berry-convex pixels: smaller principal curvature >= ``min_curvature_ratio / R`` and at
+   least ``noise_sigmas`` standard deviations of the curvature the local depth noise gives
+   (:func:`local_noise`; range- and amplitude-aware without a noise model), and
+   mean curvature <= ``max_curvature_ratio / R``.
+5. Connected regions (8-connected) of berry-convex pixels; a region is a berry when its
+   area is at least ``min_area_ratio * pi * r_px^2`` and at most
+   ``max_area_ratio * pi * r_px^2``, its mean curvature is significant against the local
+   depth noise (``min_significance``), and it is curved alike in both directions (mean
+   smaller / mean larger principal curvature >= ``min_isotropy``: a sphere 1, a cane 0).
+6. Centre of each region: every pixel's surface point pushed one radius along the
+   inward surface normal (the centre of the sphere that the pixel's surface patch lies
+   on), averaged over the region (weights: the smaller curvature). Centres closer
+   than ``merge_radii * R`` are merged (a region split by noise).
+
+Depth: (H, W) float32 metres, NaN invalid. Pixels: depth image (u = column, v = row).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numba
+import numpy as np
+
+#: smallest level's expected berry radius in px, and the ratio between levels
+_R0_PX = 3.0
+_LEVEL_STEP = 2.0 ** 0.75
+
+
+@dataclass
+class ConvexBerries:
+    """Berry candidates from convex regions (N of them, largest region first).
+
+    * ``centres_m`` (N, 3) float64: sphere centre in the depth optical frame, metres.
+    * ``radius_m`` (N,) float64: the radius used (the prior).
+    * ``u``, ``v`` (N,) float64: the centre projected into the depth image (pinhole), px.
+    * ``apex_depth_m`` (N,) float64: depth of the sphere's point nearest the camera.
+    * ``area_ratio`` (N,) float64: region area / (pi r_px^2).
+    * ``cap_mm`` (N,) float64: depth range of the region's pixels (the visible cap height).
+    * ``curvature`` (N,) float64: median smaller principal curvature x R (1 = a sphere of radius R).
+    * ``labels`` (H, W) int32: region label per pixel at the lowest threshold (0 = none), for display.
+    * ``kmin`` (H, W) float32: the smaller principal curvature map (1/m, NaN where undefined or
+      below ``noise_sigmas`` noise standard deviations).
+    * ``significance`` (N,): the region's mean curvature over its noise standard deviation.
+    * ``berry_mask`` (H, W) bool: pixels of the regions that passed the area and significance tests.
+    """
+
+    centres_m: np.ndarray
+    radius_m: np.ndarray
+    u: np.ndarray
+    v: np.ndarray
+    apex_depth_m: np.ndarray
+    area_ratio: np.ndarray
+    cap_mm: np.ndarray
+    curvature: np.ndarray
+    labels: np.ndarray | None = None
+    kmin: np.ndarray | None = None
+    significance: np.ndarray | None = None
+    berry_mask: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return int(self.centres_m.shape[0])
+
+    @classmethod
+    def empty(cls, shape=(0, 0)) -> "ConvexBerries":
+        z = np.zeros(0)
+        return cls(np.zeros((0, 3)), z, z, z, z, z, z, z, np.zeros(shape, np.int32),
+                   np.full(shape, np.nan, np.float32), z, np.zeros(shape, bool))
+
+
+def cut_at_steps(depth_m: np.ndarray, jump_m: np.ndarray | float) -> np.ndarray:
+    """(H, W) float32 copy of ``depth_m`` with NaN at both pixels of any 4-neighbour step > ``jump_m``
+    (scalar or (H, W) per pixel, metres; a pair uses the smaller of its two thresholds)."""
+    d = np.ascontiguousarray(depth_m, dtype=np.float32)
+    j = np.ascontiguousarray(np.broadcast_to(np.asarray(jump_m, np.float32), d.shape))
+    return _cut(d, j)
+
+
+@numba.njit(cache=True, nogil=True)
+def _cut(d, j):
+    H, W = d.shape
+    out = d.copy()
+    for y in range(H):
+        for x in range(W):
+            a = d[y, x]
+            if not (a == a):
+                continue
+            if x + 1 < W:
+                b = d[y, x + 1]
+                if abs(a - b) > min(j[y, x], j[y, x + 1]):
+                    out[y, x] = np.nan
+                    out[y, x + 1] = np.nan
+            if y + 1 < H:
+                b = d[y + 1, x]
+                if abs(a - b) > min(j[y, x], j[y + 1, x]):
+                    out[y, x] = np.nan
+                    out[y + 1, x] = np.nan
+    return out
+
+
+def _triangle(w: int) -> np.ndarray:
+    """Two passes of a width-w box as one separable kernel (length 2w - 1), float32."""
+    k = np.convolve(np.ones(w), np.ones(w))
+    return (k / k.sum()).astype(np.float32)
+
+
+def nan_smooth(depth_m: np.ndarray, sigma_px: float, min_support: float = 0.5, *, moments: np.ndarray | None = None,
+               origin: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """NaN-aware smoothing (normalised convolution with two box passes, ~ a Gaussian of
+    ``sigma_px``), corrected to first order where the window is one-sided: (H, W) float32,
+    NaN where the input is NaN or the window holds less than ``min_support`` of valid weight.
+
+    Near an edge of the valid pixels (a silhouette, an occlusion) the plain normalised mean
+    is the depth at the valid pixels' centroid, not at the pixel: on a sloped surface that
+    bias makes a false fold along every edge, which would hide the convexity of a berry
+    whose visible part is narrow. The centroid offset is known (the mask's first moments),
+    so ``mean - grad(mean) . offset`` removes it. ``moments``: ``_split4`` of a larger map
+    that ``depth_m`` is the crop at ``origin`` (row, col) of (saves redoing it per crop).
+    """
+    d = np.ascontiguousarray(depth_m, np.float32)
+    # two passes of a box of width w: variance 2 (w^2 - 1) / 12
+    w = max(1, int(round(np.sqrt(6.0 * sigma_px ** 2 + 1.0))))
+    w += (w + 1) % 2                      # odd
+    k = _triangle(w)
+    src = _split4(d) if moments is None else moments
+    mom = cv2.sepFilter2D(src, -1, k, k, borderType=cv2.BORDER_CONSTANT)
+    y0, x0 = (0, 0) if moments is None else origin
+    return _first_order(mom, d, np.float32(min_support), np.float32(x0), np.float32(y0))
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _split4(d):
+    """NaN-invalid map -> (H, W, 4) float32: value (0 at invalid), weight (1/0), weight * x, weight * y,
+    and x, y the pixel coordinates."""
+    H, W = d.shape
+    out = np.zeros((H, W, 4), np.float32)
+    for y in numba.prange(H):
+        for x in range(W):
+            v = d[y, x]
+            if v == v:
+                out[y, x, 0] = v
+                out[y, x, 1] = 1.0
+                out[y, x, 2] = x
+                out[y, x, 3] = y
+    return out
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _first_order(mom, d, min_support, x0, y0):
+    H, W = d.shape
+    mean = np.full((H, W), np.nan, np.float32)
+    ox = np.zeros((H, W), np.float32)
+    oy = np.zeros((H, W), np.float32)
+    for y in numba.prange(H):
+        for x in range(W):
+            wgt = mom[y, x, 1]
+            if d[y, x] == d[y, x] and wgt >= min_support:
+                mean[y, x] = mom[y, x, 0] / wgt
+                ox[y, x] = mom[y, x, 2] / wgt - (x + x0)
+                oy[y, x] = mom[y, x, 3] / wgt - (y + y0)
+    out = mean.copy()
+    for y in numba.prange(1, H - 1):
+        for x in range(1, W - 1):
+            c = mean[y, x]
+            if not (c == c):
+                continue
+            if ox[y, x] == 0.0 and oy[y, x] == 0.0:
+                continue
+            a, b = mean[y, x - 1], mean[y, x + 1]
+            if a == a and b == b:
+                gx = 0.5 * (b - a)
+            elif b == b:
+                gx = b - c
+            elif a == a:
+                gx = c - a
+            else:
+                gx = 0.0
+            t, u = mean[y - 1, x], mean[y + 1, x]
+            if t == t and u == u:
+                gy = 0.5 * (u - t)
+            elif u == u:
+                gy = u - c
+            elif t == t:
+                gy = c - t
+            else:
+                gy = 0.0
+            out[y, x] = c - gx * ox[y, x] - gy * oy[y, x]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _split(d):
+    """NaN-invalid map -> (values with 0 at invalid, weights 1/0), float32."""
+    H, W = d.shape
+    num = np.zeros((H, W), np.float32)
+    den = np.zeros((H, W), np.float32)
+    for y in range(H):
+        for x in range(W):
+            v = d[y, x]
+            if v == v:
+                num[y, x] = v
+                den[y, x] = 1.0
+    return num, den
+
+
+@numba.njit(cache=True, nogil=True)
+def _ratio(num, den, d, min_support):
+    H, W = d.shape
+    out = np.full((H, W), np.nan, np.float32)
+    for y in range(H):
+        for x in range(W):
+            if d[y, x] == d[y, x] and den[y, x] >= min_support:
+                out[y, x] = num[y, x] / den[y, x]
+    return out
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _curvatures(stack, level, sig_level, sig_n, inv_f, steps):
+    """Per pixel, from its level's smoothed map: (kmin, kmean, p, q, knoise) float32 (H, W), NaN undefined.
+
+    Central differences with the level's step ``steps[l]`` px.
+
+    ``stack`` (L, H, W) smoothed depth per level; ``level`` (H, W) int8 (-1 = none);
+    ``sig_level`` (L,) smoothing sigma px; ``sig_n`` (H, W) depth noise (m); ``inv_f`` 1 / focal px.
+    ``knoise``: curvature std from the depth noise through the second derivative of the
+    smoothing (0.244 sigma_n / sigma^3 per px^2 for a Gaussian), over the pitch squared.
+    """
+    L, H, W = stack.shape
+    kmin = np.full((H, W), np.nan, np.float32)
+    kmean = np.full((H, W), np.nan, np.float32)
+    P = np.full((H, W), np.nan, np.float32)
+    Q = np.full((H, W), np.nan, np.float32)
+    KN = np.full((H, W), np.nan, np.float32)
+    for y in numba.prange(1, H - 1):
+        for x in range(1, W - 1):
+            l = level[y, x]
+            if l < 0:
+                continue
+            h = steps[l]
+            if y - h < 0 or y + h >= H or x - h < 0 or x + h >= W:
+                continue
+            s = stack[l]
+            c = s[y, x]
+            a = s[y, x - h]
+            b = s[y, x + h]
+            t = s[y - h, x]
+            d = s[y + h, x]
+            tl = s[y - h, x - h]
+            tr = s[y - h, x + h]
+            bl = s[y + h, x - h]
+            br = s[y + h, x + h]
+            if not (c == c and a == a and b == b and t == t and d == d and tl == tl and tr == tr
+                    and bl == bl and br == br):
+                continue
+            pitch = c * inv_f * h                  # metres per stencil step at this depth
+            p = (b - a) / (2.0 * pitch)
+            q = (d - t) / (2.0 * pitch)
+            r = (a - 2.0 * c + b) / (pitch * pitch)
+            tt = (t - 2.0 * c + d) / (pitch * pitch)
+            sxy = (br - bl - tr + tl) / (4.0 * pitch * pitch)
+            w = np.sqrt(1.0 + p * p + q * q)
+            E = 1.0 + p * p
+            F = p * q
+            G = 1.0 + q * q
+            Lf = r / w
+            Mf = sxy / w
+            Nf = tt / w
+            den = E * G - F * F
+            K = (Lf * Nf - Mf * Mf) / den
+            Hm = (E * Nf - 2.0 * F * Mf + G * Lf) / (2.0 * den)
+            disc = Hm * Hm - K
+            if disc < 0.0:
+                disc = 0.0
+            kmin[y, x] = Hm - np.sqrt(disc)
+            kmean[y, x] = Hm
+            P[y, x] = p
+            Q[y, x] = q
+            sg = sig_level[l]
+            KN[y, x] = 0.244 * sig_n[y, x] / (sg * sg * sg * (c * inv_f) ** 2)
+    return kmin, kmean, P, Q, KN
+
+
+@numba.njit(cache=True, nogil=True)
+def _levels(cut, zbounds):
+    """Scale level per pixel (int8, -1 none) and per-level pixel count and bounding box.
+
+    Level l holds the depths in ``(zbounds[l + 1], zbounds[l]]`` (``zbounds`` decreasing).
+    """
+    H, W = cut.shape
+    nlev = zbounds.shape[0] - 1
+    lev = np.full((H, W), -1, np.int8)
+    count = np.zeros(nlev, np.int64)
+    box = np.empty((nlev, 4), np.int64)
+    for i in range(nlev):
+        box[i, 0] = H
+        box[i, 1] = -1
+        box[i, 2] = W
+        box[i, 3] = -1
+    for y in range(H):
+        for x in range(W):
+            z = cut[y, x]
+            if not (z > 0) or z > zbounds[0]:
+                continue
+            l = 0
+            while l < nlev - 1 and z <= zbounds[l + 1]:
+                l += 1
+            lev[y, x] = l
+            count[l] += 1
+            if y < box[l, 0]:
+                box[l, 0] = y
+            if y > box[l, 1]:
+                box[l, 1] = y
+            if x < box[l, 2]:
+                box[l, 2] = x
+            if x > box[l, 3]:
+                box[l, 3] = x
+    return lev, count, box
+
+
+def curvature_maps(depth_m: np.ndarray, focal_px: float, radius_m: float, *, sigma_radii: float = 0.2,
+                   jump_radii: float = 0.5, jump_slope: float = 7.0, min_level_pixels: int = 50,
+                   min_sigma_px: float = 1.4, step_sigmas: float = 0.5):
+    """Berry-scale principal curvatures of a depth map.
+
+    ``depth_m`` (H, W) float32 metres NaN-invalid; ``focal_px`` the depth camera's focal
+    length; ``radius_m`` the expected berry radius. Returns ``(kmin, kmean, p, q, cut, knoise)``:
+    smaller and mean principal curvature (1/m, > 0 convex towards the camera), the slopes
+    dz/dX, dz/dY, each (H, W) float32 NaN where undefined, the step-cut depth, and ``knoise``
+    the standard deviation of the curvature that the local depth noise alone gives (1/m).
+    A step between 4-neighbours cuts the surface when larger than both ``jump_radii * R``
+    and what a surface at slope ``jump_slope`` (7: 82 degrees) gives over one pixel pitch
+    ``z / f``. The scale is ``sigma = sigma_radii * r_px`` but at least ``min_sigma_px`` (a
+    second difference needs a few pixels of support whatever the berry size); the
+    derivatives are central differences with step ``h = round(step_sigmas * sigma)`` px on
+    the map smoothed by ``step_sigmas * sigma`` (by ``sigma`` where ``h`` is 1).
+    """
+    d = np.ascontiguousarray(depth_m, np.float32)
+    H, W = d.shape
+    with np.errstate(invalid="ignore"):
+        jump = np.maximum(np.float32(jump_radii * radius_m), np.float32(jump_slope / focal_px) * d)
+    cut = cut_at_steps(d, jump)
+    if H < 3 or W < 3 or not np.isfinite(cut).any():
+        nanmap = np.full((H, W), np.nan, np.float32)
+        return nanmap, nanmap.copy(), nanmap.copy(), nanmap.copy(), cut, nanmap.copy()
+    nlev = 16
+    # level l: r_px = R f / z within a factor LEVEL_STEP^(1/2) of R0 * LEVEL_STEP^l
+    zb = radius_m * focal_px / (_R0_PX * _LEVEL_STEP ** (np.arange(nlev + 1) - 0.5))
+    zb[-1] = 0.0
+    lev, count, box = _levels(cut, zb.astype(np.float32))
+    used = [int(l) for l in np.flatnonzero(count >= min_level_pixels)]
+    level = np.full((H, W), -1, np.int8)
+    moments = _split4(cut)
+    # only each level's box (plus margin) is filled; its pixels and their neighbours lie inside it
+    stack = np.empty((max(1, len(used)), H, W), np.float32)
+    sig = np.ones(max(1, len(used)), np.float64)
+    steps = np.ones(max(1, len(used)), np.int64)
+    for i, l in enumerate(used):
+        sig[i] = max(sigma_radii * _R0_PX * _LEVEL_STEP ** l, min_sigma_px)
+        steps[i] = max(1, int(round(step_sigmas * sig[i])))
+        level[lev == l] = i
+        # smooth only the level's bounding box (plus the window's reach)
+        m = int(np.ceil(3.0 * sig[i])) + 2
+        r0, r1 = max(0, box[l, 0] - m), min(H, box[l, 1] + m + 1)
+        c0, c1 = max(0, box[l, 2] - m), min(W, box[l, 3] + m + 1)
+        # with a stencil step h > 1 the map is smoothed less (step_sigmas * sigma): the curvature
+        # is still taken over the scale sigma, and the band along a silhouette or an occlusion
+        # where a one-sided window biases the smoothed surface is half as wide
+        stack[i, r0:r1, c0:c1] = nan_smooth(cut[r0:r1, c0:c1],
+                                            max(1.0, step_sigmas * sig[i]) if steps[i] > 1 else sig[i],
+                                            moments=moments[r0:r1, c0:c1], origin=(r0, c0))
+    sig_n = local_noise(cut)
+    kmin, kmean, p, q, knoise = _curvatures(stack, level, sig, sig_n, np.float32(1.0 / focal_px), steps)
+    return kmin, kmean, p, q, cut, knoise
+
+
+def local_noise(depth_m: np.ndarray, window_px: int = 7) -> np.ndarray:
+    """(H, W) float32 per-pixel depth noise estimate (m): RMS over ``window_px`` of the residual
+    from the NaN-aware 3x3 mean, scaled by sqrt(9/8) (exact for white noise on a smooth surface)."""
+    d = np.ascontiguousarray(depth_m, np.float32)
+    m3 = nan_smooth_box(d, 3)
+    r2 = (d - m3) ** 2
+    out = nan_smooth_box(r2, window_px)
+    np.sqrt(out * np.float32(9.0 / 8.0), out=out)
+    return out
+
+
+def nan_smooth_box(a: np.ndarray, w: int) -> np.ndarray:
+    """NaN-aware w x w box mean (NaN where ``a`` is NaN)."""
+    num, den = _split(a)
+    num = cv2.blur(num, (w, w), borderType=cv2.BORDER_CONSTANT)
+    den = cv2.blur(den, (w, w), borderType=cv2.BORDER_CONSTANT)
+    return _ratio(num, den, a, np.float32(1e-6))
+
+
+def _pixel_values(ys, xs, cut, kmin, kmean_map, p, q, fx, fy, cx, cy, radius_m, rays, knoise):
+    """Per-pixel values (float64 1-D arrays) the region statistics need, at pixels (ys, xs)."""
+    z = cut[ys, xs].astype(np.float64)
+    if rays is None:
+        X = (xs - cx) * z / fx
+        Y = (ys - cy) * z / fy
+    else:
+        X = rays[0, ys, xs] * z
+        Y = rays[1, ys, xs] * z
+    pp, qq = p[ys, xs].astype(np.float64), q[ys, xs].astype(np.float64)
+    wn = np.sqrt(1.0 + pp ** 2 + qq ** 2)
+    # the inward normal of z(X, Y) (away from the camera) is (-p, -q, 1) / w
+    return {"z": z, "cx": X - radius_m * pp / wn, "cy": Y - radius_m * qq / wn, "cz": z + radius_m / wn,
+            "km": kmin[ys, xs].astype(np.float64), "kh": kmean_map[ys, xs].astype(np.float64),
+            "kn": knoise[ys, xs].astype(np.float64)}
+
+
+def _region_centres(lab, n, vals, f, radius_m, sigma_radii=0.25, min_sigma_px=1.6):
+    """Per label 0..n-1 (``lab`` (M,) int64 the label of each pixel of ``vals``, 0 = none):
+    (centre (n, 3), area / (pi r_px^2), cap height mm, mean smaller curvature, significance:
+    mean curvature over its noise std given the region's independent samples, isotropy: mean
+    smaller / mean larger principal curvature: 1 on a sphere, 0 on a cylinder)."""
+    z, km, kh = vals["z"], vals["km"], vals["kh"]
+    wt = np.maximum(km, 1e-6)
+    cnt = np.bincount(lab, minlength=n).astype(np.float64)
+    sw = np.bincount(lab, wt, minlength=n)
+    cen = np.stack([np.bincount(lab, wt * vals[c], minlength=n) for c in ("cx", "cy", "cz")], axis=1)
+    zmean = np.bincount(lab, z, minlength=n) / np.maximum(cnt, 1)
+    zmin = np.full(n, np.inf)
+    zmax = np.full(n, -np.inf)
+    if lab.size:
+        o = np.argsort(lab, kind="stable")
+        ls, zs = lab[o], z[o]
+        starts = np.flatnonzero(np.r_[True, ls[1:] != ls[:-1]])
+        zmin[ls[starts]] = np.minimum.reduceat(zs, starts)
+        zmax[ls[starts]] = np.maximum.reduceat(zs, starts)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cen = cen / sw[:, None]
+        r_px = radius_m * f / zmean
+        area = cnt / (np.pi * r_px ** 2)
+        kmean = np.bincount(lab, km, minlength=n) / cnt
+        kn = np.bincount(lab, vals["kn"], minlength=n) / cnt
+        n_eff = np.maximum(1.0, cnt / (4.0 * np.pi * np.maximum(sigma_radii * r_px, min_sigma_px) ** 2))
+        signif = kmean / (kn / np.sqrt(n_eff))
+        kmax = 2.0 * np.bincount(lab, kh, minlength=n) / cnt - kmean
+        iso = kmean / kmax
+    return cen, area, 1000.0 * (zmax - zmin), kmean, signif, iso
+
+
+def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: float, radius_m: float, *,
+                   sigma_radii: float = 0.2, jump_radii: float = 0.5, jump_slope: float = 7.0,
+                   min_curvature_ratio: float = 0.3, max_curvature_ratio: float = 12.0, min_area_ratio: float = 0.08,
+                   max_area_ratio: float = 2.0, merge_radii: float = 1.0, threshold_levels: int = 2,
+                   noise_sigmas: float = 0.5, min_significance: float = 0.8, min_sigma_px: float = 1.4,
+                   min_isotropy: float = 0.3, step_sigmas: float = 0.5, rays: np.ndarray | None = None,
+                   want_mask: bool = True) -> ConvexBerries:
+    """Berry candidates of one depth map from its berry-convex regions (module docstring).
+
+    ``depth_m`` (H, W) float32 metres NaN-invalid (already confidence-filtered); ``fx, fy,
+    cx, cy`` the depth camera's pinhole intrinsics (px); ``radius_m`` the expected berry
+    radius (the prior); ``rays`` optional (2, H, W) float normalised image coordinates
+    (x/z, y/z) of each pixel's undistorted ray (else the pinhole model). Returns
+    :class:`ConvexBerries` (empty when nothing qualifies); ``u, v`` is the pinhole projection;
+    ``berry_mask`` is only filled with ``want_mask``.
+    """
+    d = np.asarray(depth_m, np.float32)
+    H, W = d.shape
+    if d.size == 0:
+        return ConvexBerries.empty((H, W))
+    f = 0.5 * (fx + fy)
+    kmin, kmean, p, q, cut, knoise = curvature_maps(d, f, radius_m, sigma_radii=sigma_radii,
+                                                    jump_radii=jump_radii, jump_slope=jump_slope,
+                                                    min_sigma_px=min_sigma_px, step_sigmas=step_sigmas)
+    with np.errstate(invalid="ignore"):
+        kmin_sig = np.where(kmin >= np.float32(noise_sigmas) * knoise, kmin, np.float32(np.nan))
+        base = (kmin_sig >= np.float32(min_curvature_ratio / radius_m)) & (kmean <= np.float32(max_curvature_ratio / radius_m))
+    # every threshold's regions lie inside the lowest threshold's mask: gather its pixels once
+    ys, xs = np.nonzero(base)
+    vals = _pixel_values(ys, xs, cut, kmin, kmean, p, q, fx, fy, cx, cy, radius_m, rays, knoise)
+    # candidate regions at thresholds min_curvature_ratio * 2^k, k < levels: touching berries whose
+    # regions join at the lowest threshold come apart at a higher one (their shared rim is less curved)
+    cand_c, cand_area, cand_cap, cand_k, cand_lab, cand_sig = [], [], [], [], [], []
+    labels_out = np.zeros((H, W), np.int32)
+    berry_mask = np.zeros((H, W), bool)
+    for k in range(max(1, int(threshold_levels))):
+        thr = min_curvature_ratio * 2.0 ** k
+        if k == 0:
+            mask = base
+        else:
+            with np.errstate(invalid="ignore"):
+                mask = base & (kmin_sig >= np.float32(thr / radius_m))
+        n, labels = cv2.connectedComponents(mask.view(np.uint8), connectivity=8, ltype=cv2.CV_32S)
+        if n <= 1:
+            break
+        c, a, cap, kk, sg, iso = _region_centres(labels[ys, xs].astype(np.int64), n, vals, f, radius_m,
+                                                 sigma_radii, min_sigma_px)
+        ok = ((np.arange(n) > 0) & (a >= min_area_ratio) & (a <= max_area_ratio) & np.all(np.isfinite(c), axis=1)
+              & (sg >= min_significance) & (iso >= min_isotropy))
+        cand_c.append(c[ok]); cand_area.append(a[ok]); cand_cap.append(cap[ok]); cand_k.append(kk[ok])
+        cand_sig.append(sg[ok])
+        cand_lab.append(np.full(int(ok.sum()), k))
+        if want_mask:
+            berry_mask[ys, xs] |= ok[labels[ys, xs]]
+        if k == 0:
+            labels_out = labels
+    if not cand_c:
+        out = ConvexBerries.empty((H, W))
+        out.kmin = kmin_sig
+        out.berry_mask = berry_mask
+        return out
+    cen = np.concatenate(cand_c)
+    area_ratio = np.concatenate(cand_area)
+    cap_mm = np.concatenate(cand_cap)
+    kk = np.concatenate(cand_k)
+    sig_all = np.concatenate(cand_sig)
+    # merge centres closer than merge_radii * R: the lowest threshold's region wins, then the larger
+    idx = np.lexsort((-area_ratio, np.concatenate(cand_lab)))
+    keep: list[int] = []
+    if idx.size:
+        C = cen[idx]
+        dd = np.linalg.norm(C[:, None, :] - C[None, :, :], axis=2)
+        taken = np.zeros(idx.size, bool)
+        for i in range(idx.size):
+            if taken[i]:
+                continue
+            keep.append(i)
+            taken |= dd[i] < merge_radii * radius_m
+    sel = idx[keep] if keep else np.zeros(0, np.int64)
+    C = cen[sel]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = fx * C[:, 0] / C[:, 2] + cx
+        v = fy * C[:, 1] / C[:, 2] + cy
+        ray = C / np.linalg.norm(C, axis=1, keepdims=True)
+    apex = C - radius_m * ray
+    return ConvexBerries(C, np.full(sel.size, float(radius_m)), u, v, apex[:, 2], area_ratio[sel], cap_mm[sel],
+                         kk[sel] * radius_m, labels_out, kmin_sig, sig_all[sel], berry_mask)
+
+
+def warmup() -> None:
+    """Compile the numba kernels (some seconds on first use without a cache)."""
+    rng = np.random.default_rng(0)
+    d = (0.3 + 0.001 * rng.random((24, 24))).astype(np.float32)
+    convex_berries(d, 500.0, 500.0, 12.0, 12.0, 0.007)

@@ -1,0 +1,201 @@
+"""Berry-scale convexity (core/convexity.py) and its use in the depth detector: properties that could fail.
+
+Scenes are ray-cast analytically (spheres, planes, cylinders) into a pinhole depth camera.
+"""
+
+import numpy as np
+import pytest
+
+from grape_yield_ros.core.autoencoder import extract_submaps_scaled
+from grape_yield_ros.core.convexity import convex_berries, curvature_maps, local_noise
+from grape_yield_ros.core.depth_berries import DepthBerryDetector
+from grape_yield_ros.core.params import PipelineParams
+from grape_yield_ros.core.peaks import significant_peaks
+from grape_yield_ros.core.types import Calibration, CameraModel
+
+H, W, F = 480, 640, 512.0
+CX, CY = W / 2, H / 2
+R = 0.007
+
+
+def rays():
+    vv, uu = np.mgrid[0:H, 0:W].astype(np.float64)
+    return (uu - CX) / F, (vv - CY) / F
+
+
+def spheres(depth, centres, radii):
+    """min(depth, first hit of each sphere) along the pixel rays."""
+    xn, yn = rays()
+    a = xn ** 2 + yn ** 2 + 1.0
+    for c, r in zip(centres, radii):
+        c = np.asarray(c, float)
+        b = xn * c[0] + yn * c[1] + c[2]
+        disc = b ** 2 - a * (c @ c - r ** 2)
+        hit = disc > 0
+        t = np.where(hit, (b - np.sqrt(np.where(hit, disc, 0.0))) / a, np.inf)
+        depth = np.minimum(depth, t)
+    return depth
+
+
+def cylinder_x(depth, y0, z0, r, x_range=(-1, 1)):
+    """A horizontal cylinder (axis along x at height y0, depth z0, radius r)."""
+    xn, yn = rays()
+    # ray t*(xn, yn, 1); distance to axis in the y-z plane
+    a = yn ** 2 + 1.0
+    b = yn * y0 + z0
+    disc = b ** 2 - a * (y0 ** 2 + z0 ** 2 - r ** 2)
+    hit = disc > 0
+    t = np.where(hit, (b - np.sqrt(np.where(hit, disc, 0.0))) / a, np.inf)
+    x = np.where(hit, t, 0.0) * xn
+    t = np.where(hit & (x >= x_range[0]) & (x <= x_range[1]), t, np.inf)
+    return np.minimum(depth, t)
+
+
+def plane(z0, tilt_x=0.0, tilt_y=0.0):
+    """Depth of the plane z = z0 + tilt_x * X + tilt_y * Y along each ray."""
+    xn, yn = rays()
+    return z0 / (1.0 - tilt_x * xn - tilt_y * yn)
+
+
+def detect(depth, **kw):
+    return convex_berries(np.asarray(depth, np.float32), F, F, CX, CY, R, **kw)
+
+
+def calib():
+    cam = CameraModel(W, H, np.array([[F, 0, CX], [0, F, CY], [0, 0, 1.0]]))
+    return Calibration(cam, cam, np.eye(3), np.zeros(3))
+
+
+def test_sphere_curvature_is_one_over_radius():
+    z = spheres(np.full((H, W), np.inf), [(0.0, 0.0, 0.3)], [R])
+    d = np.where(np.isfinite(z), z, np.nan).astype(np.float32)
+    kmin, kmean, p, q, cut, kn = curvature_maps(d, F, R)
+    r_px = R * F / (0.3 - R)
+    vv, uu = np.mgrid[0:H, 0:W]
+    inner = np.hypot(uu - CX, vv - CY) < 0.5 * r_px
+    k = kmin[inner & np.isfinite(kmin)] * R
+    assert k.size > 50
+    assert 0.8 < np.median(k) < 1.25
+    assert 0.8 < np.median(kmean[inner & np.isfinite(kmean)] * R) < 1.25
+
+
+def test_partly_occluded_sphere_is_found_without_a_persistence_peak():
+    # A neighbour 10 mm nearer and 10 mm to the side hides 17% of the berry; the paper's
+    # persistence gives no peak near the berry's apex (its component merges into the
+    # neighbour's), the convex region of the visible part still gives the berry and its centre.
+    # (Known limit: with about half hidden the visible part's convex region is under
+    # peaks.convex_min_area and the berry is missed.)
+    rng = np.random.default_rng(1)
+    back = plane(0.5)
+    hidden = (0.0, 0.0, 0.30)
+    front = (0.010, 0.0, 0.29)
+    z = spheres(back, [hidden, front], [R, R])
+    z = (z + rng.normal(0, 0.0003, z.shape)).astype(np.float32)
+    cb = detect(z)
+    dist = np.linalg.norm(cb.centres_m - np.array(hidden), axis=1)
+    assert len(cb) >= 2
+    assert dist.min() < 0.6 * R                                # the occluded berry's centre, from its visible part
+    assert np.linalg.norm(cb.centres_m - np.array(front), axis=1).min() < 0.5 * R
+    # the paper's persistence peaks have no peak on the hidden berry (its apex is covered)
+    pk = significant_peaks(z, 1.0)
+    apex_px = np.array([F * hidden[0] / (hidden[2] - R) + CX, F * hidden[1] / (hidden[2] - R) + CY])
+    r_px = R * F / hidden[2]
+    near = np.hypot(pk.u - apex_px[0], pk.v - apex_px[1]) < 0.5 * r_px
+    assert not near.any()
+
+
+def test_flat_plane_thin_string_and_cane_give_nothing():
+    rng = np.random.default_rng(2)
+    z = plane(0.45, 0.2, -0.1)
+    z = cylinder_x(z, -0.03, 0.35, 0.001)                 # netting string 10 cm in front of the leaf
+    z = cylinder_x(z, 0.04, 0.40, 0.006)                  # a cane: convex across, straight along
+    z = (z + rng.normal(0, 0.001, z.shape)).astype(np.float32)
+    assert len(detect(z)) == 0
+    det = DepthBerryDetector(PipelineParams.defaults(), calib(), model_path=False)
+    res = det.detect_depth(z)
+    assert res.n_kept == 0
+
+
+def test_scale_invariance_same_scene_at_two_distances():
+    rng = np.random.default_rng(3)
+    offs = [(-0.016, -0.01, 0.0), (0.0, -0.01, 0.002), (0.016, -0.01, 0.001), (-0.008, 0.006, 0.0),
+            (0.008, 0.006, 0.003), (0.0, 0.022, 0.001)]
+    found = []
+    for z0 in (0.25, 0.5):
+        cen = [(x, y, z0 + dz) for x, y, dz in offs]
+        z = spheres(plane(z0 + 0.2), cen, [R] * len(cen))
+        z = (z + rng.normal(0, 0.0003, z.shape)).astype(np.float32)
+        cb = detect(z)
+        rel = cb.centres_m - np.array([0.0, 0.0, z0])
+        found.append(rel)
+        # every berry found once, at its centre
+        d = np.linalg.norm(rel[:, None, :] - np.array(offs)[None], axis=2)
+        assert len(cb) == len(offs)
+        assert np.all(d.min(axis=0) < 0.5 * R)
+    a, b = found
+    d = np.linalg.norm(a[:, None, :] - b[None], axis=2)
+    assert np.all(d.min(axis=1) < 0.5 * R)                  # the same berries at both distances
+
+
+def test_local_noise_estimates_white_noise():
+    rng = np.random.default_rng(4)
+    z = (plane(0.4, 0.3, 0.1) + rng.normal(0, 0.002, (H, W))).astype(np.float32)
+    sn = local_noise(z)
+    assert 0.0017 < np.nanmedian(sn) < 0.0023
+
+
+def test_detector_both_keeps_berry_peaks_and_refuses_leaf_peaks():
+    rng = np.random.default_rng(5)
+    # a wavy leaf (persistence finds its undulations: peaks of ~8 mm) plus three berries
+    xn, yn = rays()
+    leaf = plane(0.45) + 0.004 * np.sin(xn * 0.45 / 0.012) * np.cos(yn * 0.45 / 0.015)
+    cen = [(-0.015, 0.0, 0.30), (0.0, 0.0, 0.30), (0.015, 0.0, 0.30)]
+    z = spheres(leaf, cen, [R] * 3)
+    z = (z + rng.normal(0, 0.0004, z.shape)).astype(np.float32)
+    p = PipelineParams.defaults().replace(**{"peaks.method": "both"})
+    det = DepthBerryDetector(p, calib(), model_path=False)
+    both = det.detect_depth(z)
+    pers = DepthBerryDetector(p.replace(**{"peaks.method": "persistence"}), calib(), model_path=False).detect_depth(z)
+    assert pers.n_kept > 3                                       # leaf undulations pass the paper's filters
+    k = both.take(both.kept)
+    assert len(k) == 3
+    from grape_yield_ros.core.berries import centres_from_surface_points
+    c = centres_from_surface_points(k.points_d, R)
+    d = np.linalg.norm(c[:, None, :] - np.array(cen)[None], axis=2)
+    assert np.all(d.min(axis=0) < 0.5 * R)
+    assert set(both.reason[~both.kept]) <= {"flat", "edge", "dup", "cap"}
+
+
+def test_scaled_submaps_same_berry_two_distances():
+    out = []
+    for z0 in (0.25, 0.5):
+        z = spheres(plane(z0 + 0.1), [(0.0, 0.0, z0)], [R]).astype(np.float32)
+        u, v = np.array([CX]), np.array([CY])
+        x = extract_submaps_scaled(z, u, v, np.array([z[int(CY), int(CX)]]), F, R, 2.0, 2.86)
+        assert x.shape == (1, 1, 32, 32) and x.dtype == np.float32
+        out.append(x[0, 0])
+    flat = extract_submaps_scaled(plane(0.3).astype(np.float32), [CX], [CY], [0.3], F, R, 2.0, 2.86)[0, 0]
+    same = np.mean(np.abs(out[0] - out[1]))       # nearest sampling of a 14 px window at 0.5 m
+    assert same < 0.06
+    assert same < 0.2 * np.mean(np.abs(out[0] - flat))
+    empty = extract_submaps_scaled(np.zeros((H, W), np.float32), [], [], [], F, R)
+    assert empty.shape == (0, 1, 32, 32)
+
+
+def test_empty_and_invalid_maps():
+    cb = detect(np.full((H, W), np.nan, np.float32))
+    assert len(cb) == 0 and cb.centres_m.shape == (0, 3)
+    cb = detect(np.zeros((0, 0), np.float32))
+    assert len(cb) == 0
+    det = DepthBerryDetector(PipelineParams.defaults(), calib(), model_path=False)
+    res = det.detect_depth(np.full((H, W), np.nan, np.float32))
+    assert len(res) == 0 and res.points_d.shape == (0, 3)
+
+
+@pytest.mark.parametrize("method", ["persistence", "convexity", "both"])
+def test_methods_find_visible_berries(method):
+    cen = [(-0.01, 0.0, 0.3), (0.01, 0.0, 0.3)]
+    z = spheres(plane(0.5), cen, [R, R]).astype(np.float32)
+    p = PipelineParams.defaults().replace(**{"peaks.method": method})
+    res = DepthBerryDetector(p, calib(), model_path=False).detect_depth(z)
+    assert res.n_kept == 2
