@@ -199,3 +199,79 @@ def test_methods_find_visible_berries(method):
     p = PipelineParams.defaults().replace(**{"peaks.method": method})
     res = DepthBerryDetector(p, calib(), model_path=False).detect_depth(z)
     assert res.n_kept == 2
+
+
+# --------------------------------------------------------------------------- the fast paths against plain references
+
+
+def _holey_map(seed=0, shape=(60, 80)):
+    rng = np.random.default_rng(seed)
+    vv, uu = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float64)
+    d = 0.4 + 0.0004 * uu + 0.01 * np.sin(vv / 7.0) + rng.normal(0, 0.001, shape)
+    d[rng.random(shape) < 0.15] = np.nan
+    d[10:25, 30:45] = np.nan                       # a hole with edges
+    return d.astype(np.float32)
+
+
+def test_local_noise_matches_brute_force_nan_window_means():
+    d = _holey_map()
+    Hs, Ws = d.shape
+
+    def nanbox(a, w):
+        r = w // 2
+        out = np.full(a.shape, np.nan)
+        for y in range(Hs):
+            for x in range(Ws):
+                if np.isfinite(a[y, x]):
+                    out[y, x] = np.nanmean(a[max(0, y - r):y + r + 1, max(0, x - r):x + r + 1])
+        return out
+
+    ref = np.sqrt(9.0 / 8.0 * nanbox((d - nanbox(d, 3)) ** 2, 7))
+    got = local_noise(d)
+    assert np.array_equal(np.isfinite(got), np.isfinite(d))
+    np.testing.assert_allclose(got[np.isfinite(d)], ref[np.isfinite(d)], rtol=1e-4, atol=1e-7)
+
+
+def test_nan_smooth_need_mask_gives_the_full_maps_values_there_and_nan_elsewhere():
+    from grape_yield_ros.core.convexity import nan_smooth
+
+    d = _holey_map(1)
+    full = nan_smooth(d, 2.0)
+    need = (np.random.default_rng(2).random(d.shape) < 0.3).astype(np.uint8)
+    part = nan_smooth(d, 2.0, need=need)
+    sel = need.astype(bool)
+    assert np.array_equal(part[sel], full[sel], equal_nan=True)
+    assert np.all(np.isnan(part[~sel]))
+    assert np.isfinite(full[sel]).sum() > 0.5 * sel.sum()
+
+
+def test_detector_smoothed_depth_is_made_on_demand_and_equals_the_box_mean():
+    from grape_yield_ros.core.depth_filter import smooth_depth
+
+    cam = CameraModel(W, H, np.array([[F, 0, CX], [0, F, CY], [0, 0, 1.0]]))
+    calib = Calibration(cam, cam, np.eye(3), np.zeros(3))
+    d = spheres(np.full((H, W), 0.5), [(0.0, 0.0, 0.3)], [R]).astype(np.float32)
+    det = DepthBerryDetector(PipelineParams.defaults(), calib, model_path=False)
+    res = det.detect_depth(d)
+    assert res.n_kept >= 1
+    ref = smooth_depth(res.filtered_depth, det.params.peaks.smooth_px)
+    assert np.array_equal(res.smoothed_depth, ref, equal_nan=True)
+    assert np.array_equal(res.take(res.kept).smoothed_depth, ref, equal_nan=True)
+
+
+def test_convexity_works_in_a_forked_child():
+    """The worker thread does not survive a fork: a child must make its own (else it hangs)."""
+    import multiprocessing as mp
+
+    d = spheres(np.full((H, W), 0.5), [(0.0, 0.0, 0.3)], [R]).astype(np.float32)[180:300, 240:400]
+    convex_berries(d, F, F, 80, 60, R)                      # the parent's worker thread exists now
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    p = ctx.Process(target=lambda: q.put(len(convex_berries(d, F, F, 80, 60, R))))
+    p.start()
+    p.join(60)
+    alive = p.is_alive()
+    if alive:
+        p.kill()
+    assert not alive and p.exitcode == 0
+    assert q.get(timeout=5) == len(convex_berries(d, F, F, 80, 60, R)) >= 1

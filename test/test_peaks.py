@@ -329,18 +329,18 @@ def test_detector_bad_inputs(case, method):
     assert b.centres_m.shape == (res.n_kept, 3)
 
 
-def test_bench_scoring_counts_tp_fp_and_ignores_barely_visible():
-    from grape_yield_ros.benchmarks.peaks import match_berries, summarise_scores
+def test_bench_depth_stage_field_figure_times_every_frame_of_the_sample_bag():
+    from grape_yield_ros.bag.reader import FrameReader
+    from grape_yield_ros.benchmarks.peaks import FIELD_BAG, field_figure
 
-    truth = {"berries": [
-        {"centre_m": [0.0, 0.0, 0.3], "radius_mm": 7.0, "visible_color": 0.9},
-        {"centre_m": [0.02, 0.0, 0.3], "radius_mm": 7.0, "visible_color": 0.1},
-        {"centre_m": [0.04, 0.0, 0.3], "radius_mm": 7.0, "visible_color": 0.5}]}
-    est = np.array([[0.001, 0.0, 0.302],     # berry 0: TP
-                    [0.002, 0.0, 0.300],     # a second estimate on berry 0: FP (one-to-one)
-                    [0.021, 0.0, 0.301],     # berry 1, under the visibility cut: ignored
-                    [0.10, 0.0, 0.3]])       # nothing there: FP
-    r = match_berries(est, truth)
-    assert r == {"tp": 1, "fp": 2, "ignored": 1, "n_true": 2}
-    s = summarise_scores([r, match_berries(np.zeros((0, 3)), truth)])
-    assert s["precision"] == pytest.approx(1 / 3) and s["recall"] == pytest.approx(1 / 4) and s["fp_per_frame"] == 1.0
+    if not FIELD_BAG.is_file():
+        pytest.skip("bags/note10_field.mcap not in this checkout")
+    fig = field_figure(quick=True)
+    n = sum(1 for _ in FrameReader(FIELD_BAG))
+    assert fig["name"] == "depth_stage_field_ms" and fig["unit"] == "ms"
+    assert len(fig["per_frame_ms"]) == len(fig["kept_per_frame"]) == n >= 5
+    assert 0 < fig["value"] < 5000 and min(fig["per_frame_ms"]) <= fig["value"] <= max(fig["per_frame_ms"])
+    assert sum(fig["kept_per_frame"]) > 0          # berries are found on the field frames
+    assert fig["shape"] == [480, 640] and "convexity" in fig["median_frame_stages_ms"]
+    missing = field_figure(quick=True, bag=FIELD_BAG.with_name("no_such.mcap"))
+    assert missing["ratio"] is not None and "no_such" in str(missing["ratio"])

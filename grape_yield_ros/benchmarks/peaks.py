@@ -21,17 +21,26 @@ same map with holes and a confidence map: confidence filter + berry candidates
 (``peaks.method``: default the berry-scale convexity, core/convexity.py) + 3D points +
 autoencoder. ``depth_stage_both_ms`` / ``depth_stage_persistence_ms`` beside it: the same
 with ``peaks.method`` both / persistence (the paper's peaks + SDF).
+
+``depth_stage_field_ms``: the same default depth stage (the profile's defaults) on the real
+frames of the bundled sample bag ``bags/note10_field.mcap`` (read with ``FrameReader``): the
+median over its depth frames of each frame's median time. A synthetic map is easier than a
+field scene (fewer depth layers, so fewer scale levels and smaller boxes), so the budget
+(issue 4: 20 ms per 640x480 frame on 2 cores) is checked here.
 """
 
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 
 from . import figure, time_call
 
-NAMES = ("peaks_ms", "depth_stage_ms")
+NAMES = ("peaks_ms", "depth_stage_ms", "depth_stage_field_ms")
+#: the bundled sample bag whose frames ``depth_stage_field_ms`` times (repository root, bags/)
+FIELD_BAG = Path(__file__).resolve().parents[2] / "bags" / "note10_field.mcap"
 H, W = 480, 640
 FX = FY = 520.0
 
@@ -242,69 +251,37 @@ def figures(quick: bool) -> list[dict]:
         stages_ms={k: round(v, 3) for k, v in res.timings_ms.items()},
         candidates=len(res), scored_by_autoencoder=int(np.sum(np.isfinite(res.ae_error))),
         kept=res.n_kept, repeats=reps, **other))
+    figs.append(field_figure(quick))
     return figs
 
 
-# --------------------------------------------------------------------------- scoring against simulator truth
+def field_figure(quick: bool, bag: Path = FIELD_BAG) -> dict:
+    """``depth_stage_field_ms``: :meth:`DepthBerryDetector.detect` (profile defaults, shipped
+    autoencoder when enabled) on each depth frame of ``bag``; median over frames of the per-frame
+    median (``missing`` when the bag is not there, e.g. an installed package without the repo)."""
+    from ..bag.reader import FrameReader
+    from ..core.depth_berries import DepthBerryDetector
+    from ..core.params import profile_defaults
 
-
-def match_berries(centres_m: np.ndarray, truth_frame: dict, *, min_visible: float = 0.3,
-                  tol_radii: float = 1.0) -> dict:
-    """Score estimated berry centres (N, 3) (depth optical frame, m) against one truth frame.
-
-    One-to-one assignment (Hungarian) of estimates to true berries whose centres lie
-    within ``tol_radii`` true radii. A match to a berry at least ``min_visible`` visible
-    in colour is a true positive; a match to a less visible one is ignored (neither TP
-    nor FP); an unmatched estimate is a false positive. Returns
-    ``{"tp", "fp", "ignored", "n_true"}`` with ``n_true`` the berries at least ``min_visible``.
-    """
-    from scipy.optimize import linear_sum_assignment
-
-    B = truth_frame["berries"]
-    P = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
-    vis = np.array([b["visible_color"] for b in B], dtype=np.float64)
-    n_true = int(np.sum(vis >= min_visible))
-    if len(P) == 0 or len(B) == 0:
-        return {"tp": 0, "fp": int(len(P)), "ignored": 0, "n_true": n_true}
-    C = np.array([b["centre_m"] for b in B], dtype=np.float64)
-    R = np.array([b["radius_mm"] for b in B], dtype=np.float64) / 1000.0
-    D = np.linalg.norm(P[:, None, :] - C[None], axis=2) / R[None]
-    cost = np.where(D <= tol_radii, D, 1e6)
-    r, c = linear_sum_assignment(cost)
-    c = c[cost[r, c] < 1e6]
-    tp = int(np.sum(vis[c] >= min_visible))
-    ignored = int(c.size - tp)
-    return {"tp": tp, "fp": int(len(P) - c.size), "ignored": ignored, "n_true": n_true}
-
-
-def summarise_scores(rows: list[dict]) -> dict:
-    """Totals over frames: precision, recall, per-frame count R^2 (linear fit, as the paper) and
-    against the identity line, false positives per frame."""
-    tp = np.array([r["tp"] for r in rows], float)
-    fp = np.array([r["fp"] for r in rows], float)
-    nt = np.array([r["n_true"] for r in rows], float)
-    count = tp + fp
-    out = {"frames": len(rows), "tp": int(tp.sum()), "fp": int(fp.sum()), "n_true": int(nt.sum()),
-           "precision": float(tp.sum() / max(tp.sum() + fp.sum(), 1.0)),
-           "recall": float(tp.sum() / max(nt.sum(), 1.0)),
-           "fp_per_frame": float(fp.mean()) if len(rows) else 0.0}
-    if len(rows) > 1 and np.std(nt) > 0 and np.std(count) > 0:
-        out["count_r2_fit"] = float(np.corrcoef(count, nt)[0, 1] ** 2)
-        out["count_r2_identity"] = float(1 - np.sum((nt - count) ** 2) / np.sum((nt - nt.mean()) ** 2))
-    return out
-
-
-def score_process_output(out_dir, truth_json, *, min_visible: float = 0.3) -> dict:
-    """Score ``OUT/berries.csv`` of ``grape-yield process`` against ``OUT.truth.json`` of ``simulate``."""
-    import csv
-    import json
-    from pathlib import Path
-
-    truth = json.loads(Path(truth_json).read_text())
-    by_frame: dict[int, list] = {}
-    with open(Path(out_dir) / "berries.csv", newline="") as fh:
-        for row in csv.DictReader(fh):
-            by_frame.setdefault(int(row["frame"]), []).append((float(row["x_m"]), float(row["y_m"]), float(row["z_m"])))
-    rows = [match_berries(np.array(by_frame.get(f["frame"], []), float).reshape(-1, 3), f, min_visible=min_visible)
-            for f in truth["frames"]]
-    return summarise_scores(rows)
+    if not Path(bag).is_file():
+        return figure("depth_stage_field_ms", float("nan"), "ms", "—", missing=str(bag))
+    reader = FrameReader(bag)
+    frames = [f.replace(color=None, color_compressed=None) for f in reader]
+    params = profile_defaults(reader.profile)
+    det = DepthBerryDetector(params, None)
+    reps = 10 if quick else 40
+    per_frame, kept, stages = [], [], []
+    for fr in frames:
+        res = det.detect(fr)
+        per_frame.append(time_call(lambda: det.detect(fr), repeats=reps, warmup=1))
+        kept.append(res.n_kept)
+        stages.append(res.timings_ms)
+    i = int(np.argsort(per_frame)[len(per_frame) // 2])
+    return figure("depth_stage_field_ms", float(np.median(per_frame)), "ms", "—",
+                  note=f"filter + candidates (peaks.method {params.peaks.method}) + 3D"
+                       + (" + autoencoder" if det.autoencoder is not None else "")
+                       + f" on the {len(frames)} depth frames of {Path(bag).name} (profile {reader.profile}); "
+                         "budget 20 ms (issue 4)",
+                  per_frame_ms=[round(t, 3) for t in per_frame], kept_per_frame=kept,
+                  median_frame_stages_ms={k: round(v, 3) for k, v in stages[i].items()},
+                  shape=list(frames[0].depth_m.shape) if frames else None, repeats=reps)

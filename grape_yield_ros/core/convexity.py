@@ -46,6 +46,12 @@ Algorithm (all sizes follow the expected berry radius in pixels at each pixel's 
    on), averaged over the region (weights: the smaller curvature). Centres closer
    than ``merge_radii * R`` are merged (a region split by noise).
 
+Cost (issue 4: the whole depth stage <= 20 ms per 640x480 frame on 2 cores): levels whose
+box widths are the same share one convolution (over their boxes' union), the first-order
+correction is only computed where a level's curvature stencil reaches, and the noise map,
+every other convolution group and half of the curvature rows run on one worker thread
+(the kernels release the GIL). The results are those of the plain computation, bit for bit.
+
 Depth: (H, W) float32 metres, NaN invalid. Pixels: depth image (u = column, v = row).
 """
 
@@ -133,6 +139,12 @@ def _cut(d, j):
     return out
 
 
+def _box_width(sigma_px: float) -> int:
+    """Odd box width w whose two passes (variance 2 (w^2 - 1) / 12) best give ``sigma_px``."""
+    w = max(1, int(round(np.sqrt(6.0 * sigma_px ** 2 + 1.0))))
+    return w + (w + 1) % 2
+
+
 def _triangle(w: int) -> np.ndarray:
     """Two passes of a width-w box as one separable kernel (length 2w - 1), float32."""
     k = np.convolve(np.ones(w), np.ones(w))
@@ -140,7 +152,8 @@ def _triangle(w: int) -> np.ndarray:
 
 
 def nan_smooth(depth_m: np.ndarray, sigma_px: float, min_support: float = 0.5, *, moments: np.ndarray | None = None,
-               origin: tuple[int, int] = (0, 0)) -> np.ndarray:
+               origin: tuple[int, int] = (0, 0), need: np.ndarray | None = None,
+               out: np.ndarray | None = None) -> np.ndarray:
     """NaN-aware smoothing (normalised convolution with two box passes, ~ a Gaussian of
     ``sigma_px``), corrected to first order where the window is one-sided: (H, W) float32,
     NaN where the input is NaN or the window holds less than ``min_support`` of valid weight.
@@ -151,25 +164,29 @@ def nan_smooth(depth_m: np.ndarray, sigma_px: float, min_support: float = 0.5, *
     whose visible part is narrow. The centroid offset is known (the mask's first moments),
     so ``mean - grad(mean) . offset`` removes it. ``moments``: ``_split4`` of a larger map
     that ``depth_m`` is the crop at ``origin`` (row, col) of (saves redoing it per crop).
+    ``need``: optional (H, W) uint8, the pixels whose value is wanted (others are NaN: saves
+    the work there); ``out``: optional (H, W) float32 array written in place and returned.
     """
     d = np.ascontiguousarray(depth_m, np.float32)
-    # two passes of a box of width w: variance 2 (w^2 - 1) / 12
-    w = max(1, int(round(np.sqrt(6.0 * sigma_px ** 2 + 1.0))))
-    w += (w + 1) % 2                      # odd
-    k = _triangle(w)
+    k = _triangle(_box_width(sigma_px))
     src = _split4(d) if moments is None else moments
     mom = cv2.sepFilter2D(src, -1, k, k, borderType=cv2.BORDER_CONSTANT)
     y0, x0 = (0, 0) if moments is None else origin
-    return _first_order(mom, d, np.float32(min_support), np.float32(x0), np.float32(y0))
+    if need is None:
+        need = np.ones(d.shape, np.uint8)
+    if out is None:
+        out = np.empty(d.shape, np.float32)
+    _first_order(mom, d, np.float32(min_support), np.float32(x0), np.float32(y0), need, out)
+    return out
 
 
-@numba.njit(cache=True, nogil=True, parallel=True)
+@numba.njit(cache=True, nogil=True)
 def _split4(d):
     """NaN-invalid map -> (H, W, 4) float32: value (0 at invalid), weight (1/0), weight * x, weight * y,
     and x, y the pixel coordinates."""
     H, W = d.shape
     out = np.zeros((H, W, 4), np.float32)
-    for y in numba.prange(H):
+    for y in range(H):
         for x in range(W):
             v = d[y, x]
             if v == v:
@@ -180,28 +197,36 @@ def _split4(d):
     return out
 
 
-@numba.njit(cache=True, nogil=True, parallel=True)
-def _first_order(mom, d, min_support, x0, y0):
+@numba.njit(cache=True, nogil=True, inline="always")
+def _mean_at(mom, d, y, x, min_support):
+    wgt = mom[y, x, 1]
+    if d[y, x] == d[y, x] and wgt >= min_support:
+        return mom[y, x, 0] / wgt
+    return np.nan
+
+
+@numba.njit(cache=True, nogil=True)
+def _first_order(mom, d, min_support, x0, y0, need, out):
+    """Normalised mean minus grad(mean) . (centroid offset), written to ``out`` where ``need``
+    (NaN elsewhere); the gradient is one-sided where a neighbour's mean is undefined."""
     H, W = d.shape
-    mean = np.full((H, W), np.nan, np.float32)
-    ox = np.zeros((H, W), np.float32)
-    oy = np.zeros((H, W), np.float32)
-    for y in numba.prange(H):
+    for y in range(H):
         for x in range(W):
+            if need[y, x] == 0:
+                out[y, x] = np.nan
+                continue
             wgt = mom[y, x, 1]
-            if d[y, x] == d[y, x] and wgt >= min_support:
-                mean[y, x] = mom[y, x, 0] / wgt
-                ox[y, x] = mom[y, x, 2] / wgt - (x + x0)
-                oy[y, x] = mom[y, x, 3] / wgt - (y + y0)
-    out = mean.copy()
-    for y in numba.prange(1, H - 1):
-        for x in range(1, W - 1):
-            c = mean[y, x]
-            if not (c == c):
+            if not (d[y, x] == d[y, x] and wgt >= min_support):
+                out[y, x] = np.nan
                 continue
-            if ox[y, x] == 0.0 and oy[y, x] == 0.0:
+            c = mom[y, x, 0] / wgt
+            ox = mom[y, x, 2] / wgt - (x + x0)
+            oy = mom[y, x, 3] / wgt - (y + y0)
+            if (ox == 0.0 and oy == 0.0) or y == 0 or x == 0 or y == H - 1 or x == W - 1:
+                out[y, x] = c
                 continue
-            a, b = mean[y, x - 1], mean[y, x + 1]
+            a = _mean_at(mom, d, y, x - 1, min_support)
+            b = _mean_at(mom, d, y, x + 1, min_support)
             if a == a and b == b:
                 gx = 0.5 * (b - a)
             elif b == b:
@@ -210,7 +235,8 @@ def _first_order(mom, d, min_support, x0, y0):
                 gx = c - a
             else:
                 gx = 0.0
-            t, u = mean[y - 1, x], mean[y + 1, x]
+            t = _mean_at(mom, d, y - 1, x, min_support)
+            u = _mean_at(mom, d, y + 1, x, min_support)
             if t == t and u == u:
                 gy = 0.5 * (u - t)
             elif u == u:
@@ -219,39 +245,25 @@ def _first_order(mom, d, min_support, x0, y0):
                 gy = c - t
             else:
                 gy = 0.0
-            out[y, x] = c - gx * ox[y, x] - gy * oy[y, x]
+            out[y, x] = c - gx * ox - gy * oy
     return out
 
 
-@numba.njit(cache=True, nogil=True)
-def _split(d):
-    """NaN-invalid map -> (values with 0 at invalid, weights 1/0), float32."""
-    H, W = d.shape
-    num = np.zeros((H, W), np.float32)
-    den = np.zeros((H, W), np.float32)
-    for y in range(H):
-        for x in range(W):
-            v = d[y, x]
-            if v == v:
-                num[y, x] = v
-                den[y, x] = 1.0
-    return num, den
-
-
-@numba.njit(cache=True, nogil=True)
-def _ratio(num, den, d, min_support):
-    H, W = d.shape
-    out = np.full((H, W), np.nan, np.float32)
-    for y in range(H):
-        for x in range(W):
-            if d[y, x] == d[y, x] and den[y, x] >= min_support:
-                out[y, x] = num[y, x] / den[y, x]
-    return out
-
-
-@numba.njit(cache=True, nogil=True, parallel=True)
 def _curvatures(stack, level, sig_level, sig_n, inv_f, steps):
-    """Per pixel, from its level's smoothed map: (kmin, kmean, p, q, knoise) float32 (H, W), NaN undefined.
+    """:func:`_curvatures_rows` over the whole map, the upper half of the rows on the worker thread."""
+    L, H, W = stack.shape
+    out = tuple(np.full((H, W), np.nan, np.float32) for _ in range(5))
+    mid = H // 2
+    job = _pool().submit(_curvatures_rows, stack, level, sig_level, sig_n, inv_f, steps, 1, mid, *out)
+    _curvatures_rows(stack, level, sig_level, sig_n, inv_f, steps, mid, H - 1, *out)
+    job.result()
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _curvatures_rows(stack, level, sig_level, sig_n, inv_f, steps, y_lo, y_hi, kmin, kmean, P, Q, KN):
+    """Rows y_lo..y_hi-1: per pixel, from its level's smoothed map, written to (kmin, kmean, p, q, knoise)
+    float32 (H, W) (left NaN where undefined).
 
     Central differences with the level's step ``steps[l]`` px.
 
@@ -261,12 +273,7 @@ def _curvatures(stack, level, sig_level, sig_n, inv_f, steps):
     smoothing (0.244 sigma_n / sigma^3 per px^2 for a Gaussian), over the pitch squared.
     """
     L, H, W = stack.shape
-    kmin = np.full((H, W), np.nan, np.float32)
-    kmean = np.full((H, W), np.nan, np.float32)
-    P = np.full((H, W), np.nan, np.float32)
-    Q = np.full((H, W), np.nan, np.float32)
-    KN = np.full((H, W), np.nan, np.float32)
-    for y in numba.prange(1, H - 1):
+    for y in range(max(1, y_lo), min(H - 1, y_hi)):
         for x in range(1, W - 1):
             l = level[y, x]
             if l < 0:
@@ -274,16 +281,15 @@ def _curvatures(stack, level, sig_level, sig_n, inv_f, steps):
             h = steps[l]
             if y - h < 0 or y + h >= H or x - h < 0 or x + h >= W:
                 continue
-            s = stack[l]
-            c = s[y, x]
-            a = s[y, x - h]
-            b = s[y, x + h]
-            t = s[y - h, x]
-            d = s[y + h, x]
-            tl = s[y - h, x - h]
-            tr = s[y - h, x + h]
-            bl = s[y + h, x - h]
-            br = s[y + h, x + h]
+            c = stack[l, y, x]
+            a = stack[l, y, x - h]
+            b = stack[l, y, x + h]
+            t = stack[l, y - h, x]
+            d = stack[l, y + h, x]
+            tl = stack[l, y - h, x - h]
+            tr = stack[l, y - h, x + h]
+            bl = stack[l, y + h, x - h]
+            br = stack[l, y + h, x + h]
             if not (c == c and a == a and b == b and t == t and d == d and tl == tl and tr == tr
                     and bl == bl and br == br):
                 continue
@@ -312,7 +318,7 @@ def _curvatures(stack, level, sig_level, sig_n, inv_f, steps):
             Q[y, x] = q
             sg = sig_level[l]
             KN[y, x] = 0.244 * sig_n[y, x] / (sg * sg * sg * (c * inv_f) ** 2)
-    return kmin, kmean, P, Q, KN
+    return 0
 
 
 @numba.njit(cache=True, nogil=True)
@@ -352,6 +358,40 @@ def _levels(cut, zbounds):
     return lev, count, box
 
 
+def _smooth_group(w, members, moments, cut, lev, steps, stack):
+    """Smooth the levels ``members`` ((stack index, level, crop box), same box width ``w``) into
+    ``stack``: one convolution of the moments over the boxes' union, then each level's pixels
+    (and their stencils' reach) are corrected to first order."""
+    r0 = min(c[0] for _, _, c in members)
+    r1 = max(c[1] for _, _, c in members)
+    c0 = min(c[2] for _, _, c in members)
+    c1 = max(c[3] for _, _, c in members)
+    k = _triangle(w)
+    mom = cv2.sepFilter2D(moments[r0:r1, c0:c1], -1, k, k, borderType=cv2.BORDER_CONSTANT)
+    for i, l, _ in members:
+        # the curvature stencil of the level's pixels reaches h px: only those values are computed
+        h = int(steps[i])
+        need = cv2.dilate((lev[r0:r1, c0:c1] == l).view(np.uint8), np.ones((2 * h + 1, 2 * h + 1), np.uint8))
+        _first_order(mom, cut[r0:r1, c0:c1], np.float32(0.5), np.float32(c0), np.float32(r0), need,
+                     stack[i, r0:r1, c0:c1])
+
+
+_POOL: dict = {}
+
+
+def _pool():
+    """One worker thread per process, shared, for the work that overlaps the calling thread's
+    (the depth stage's budget is 2 cores); made anew in a forked child (threads do not survive a fork)."""
+    import os
+
+    pid = os.getpid()
+    if pid not in _POOL:
+        import concurrent.futures
+        _POOL.clear()
+        _POOL[pid] = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="convexity")
+    return _POOL[pid]
+
+
 def curvature_maps(depth_m: np.ndarray, focal_px: float, radius_m: float, *, sigma_radii: float = 0.2,
                    jump_radii: float = 0.5, jump_slope: float = 7.0, min_level_pixels: int = 50,
                    min_sigma_px: float = 1.4, step_sigmas: float = 0.5):
@@ -384,26 +424,51 @@ def curvature_maps(depth_m: np.ndarray, focal_px: float, radius_m: float, *, sig
     lev, count, box = _levels(cut, zb.astype(np.float32))
     used = [int(l) for l in np.flatnonzero(count >= min_level_pixels)]
     level = np.full((H, W), -1, np.int8)
+    # the noise map (independent of the smoothing) is made on a second core meanwhile (numba nogil)
+    noise = _pool().submit(local_noise, cut)
     moments = _split4(cut)
     # only each level's box (plus margin) is filled; its pixels and their neighbours lie inside it
     stack = np.empty((max(1, len(used)), H, W), np.float32)
     sig = np.ones(max(1, len(used)), np.float64)
     steps = np.ones(max(1, len(used)), np.int64)
+    groups: dict[int, list] = {}
     for i, l in enumerate(used):
         sig[i] = max(sigma_radii * _R0_PX * _LEVEL_STEP ** l, min_sigma_px)
         steps[i] = max(1, int(round(step_sigmas * sig[i])))
         level[lev == l] = i
-        # smooth only the level's bounding box (plus the window's reach)
-        m = int(np.ceil(3.0 * sig[i])) + 2
-        r0, r1 = max(0, box[l, 0] - m), min(H, box[l, 1] + m + 1)
-        c0, c1 = max(0, box[l, 2] - m), min(W, box[l, 3] + m + 1)
         # with a stencil step h > 1 the map is smoothed less (step_sigmas * sigma): the curvature
         # is still taken over the scale sigma, and the band along a silhouette or an occlusion
         # where a one-sided window biases the smoothed surface is half as wide
-        stack[i, r0:r1, c0:c1] = nan_smooth(cut[r0:r1, c0:c1],
-                                            max(1.0, step_sigmas * sig[i]) if steps[i] > 1 else sig[i],
-                                            moments=moments[r0:r1, c0:c1], origin=(r0, c0))
-    sig_n = local_noise(cut)
+        s_eff = max(1.0, step_sigmas * sig[i]) if steps[i] > 1 else sig[i]
+        # smooth only the level's bounding box (plus the window's reach)
+        m = int(np.ceil(3.0 * sig[i])) + 2
+        crop = (max(0, box[l, 0] - m), min(H, box[l, 1] + m + 1), max(0, box[l, 2] - m), min(W, box[l, 3] + m + 1))
+        groups.setdefault(_box_width(s_eff), []).append((i, l, crop))
+    # levels whose smoothing windows are the same share one convolution (over their boxes' union);
+    # the groups are independent: every other one goes to the worker thread (cv2 and numba release the GIL)
+    # (greedy by cost ~ union box area x levels; the worker starts with the noise map's ~ H x W)
+    jobs = []
+    load = [0.0, float(H * W)]          # this thread, the worker
+    todo = []
+    for w, members in groups.items():
+        area = ((max(c[1] for _, _, c in members) - min(c[0] for _, _, c in members))
+                * (max(c[3] for _, _, c in members) - min(c[2] for _, _, c in members)))
+        todo.append((area * (1.0 + 0.5 * len(members)), w, members))
+    todo.sort(key=lambda t: -t[0])
+    mine = []
+    for cost, w, members in todo:
+        j = int(load[1] < load[0])
+        load[j] += cost
+        args = (w, members, moments, cut, lev, steps, stack)
+        if j:
+            jobs.append(_pool().submit(_smooth_group, *args))
+        else:
+            mine.append(args)
+    for args in mine:
+        _smooth_group(*args)
+    for job in jobs:
+        job.result()
+    sig_n = noise.result()
     kmin, kmean, p, q, knoise = _curvatures(stack, level, sig, sig_n, np.float32(1.0 / focal_px), steps)
     return kmin, kmean, p, q, cut, knoise
 
@@ -412,66 +477,155 @@ def local_noise(depth_m: np.ndarray, window_px: int = 7) -> np.ndarray:
     """(H, W) float32 per-pixel depth noise estimate (m): RMS over ``window_px`` of the residual
     from the NaN-aware 3x3 mean, scaled by sqrt(9/8) (exact for white noise on a smooth surface)."""
     d = np.ascontiguousarray(depth_m, np.float32)
-    m3 = nan_smooth_box(d, 3)
-    r2 = (d - m3) ** 2
-    out = nan_smooth_box(r2, window_px)
+    if d.ndim != 2 or d.size == 0:
+        return np.sqrt(np.float32(9.0 / 8.0) * d * np.float32(0.0))
+    r2 = _nan_box_mean(d, 3, True)
+    out = _nan_box_mean(r2, int(window_px), False)
     np.sqrt(out * np.float32(9.0 / 8.0), out=out)
     return out
 
 
-def nan_smooth_box(a: np.ndarray, w: int) -> np.ndarray:
-    """NaN-aware w x w box mean (NaN where ``a`` is NaN)."""
-    num, den = _split(a)
-    num = cv2.blur(num, (w, w), borderType=cv2.BORDER_CONSTANT)
-    den = cv2.blur(den, (w, w), borderType=cv2.BORDER_CONSTANT)
-    return _ratio(num, den, a, np.float32(1e-6))
+@numba.njit(cache=True, nogil=True)
+def _nan_box_mean(a, w, residual):
+    """NaN-aware w x w box mean of ``a`` (H, W) float32 (mean of the valid pixels in the window,
+    the image outside counts as invalid; NaN where ``a`` is NaN); with ``residual`` the squared
+    difference of ``a`` from that mean instead. Separable running sums (float64)."""
+    H, W = a.shape
+    r = w // 2
+    rn = np.zeros((H, W), np.float64)
+    rd = np.zeros((H, W), np.float64)
+    for y in range(H):
+        sn = 0.0
+        sd = 0.0
+        for x in range(min(r, W)):
+            v = a[y, x]
+            if v == v:
+                sn += v
+                sd += 1.0
+        for x in range(W):
+            xa = x + r
+            if xa < W:
+                v = a[y, xa]
+                if v == v:
+                    sn += v
+                    sd += 1.0
+            xr = x - r - 1
+            if xr >= 0:
+                v = a[y, xr]
+                if v == v:
+                    sn -= v
+                    sd -= 1.0
+            rn[y, x] = sn
+            rd[y, x] = sd
+    out = np.full((H, W), np.nan, np.float32)
+    cn = np.zeros(W, np.float64)
+    cd = np.zeros(W, np.float64)
+    for y in range(min(r, H)):
+        for x in range(W):
+            cn[x] += rn[y, x]
+            cd[x] += rd[y, x]
+    for y in range(H):
+        ya = y + r
+        yr = y - r - 1
+        for x in range(W):
+            if ya < H:
+                cn[x] += rn[ya, x]
+                cd[x] += rd[ya, x]
+            if yr >= 0:
+                cn[x] -= rn[yr, x]
+                cd[x] -= rd[yr, x]
+            v = a[y, x]
+            if v == v and cd[x] > 0.5:
+                m = cn[x] / cd[x]
+                if residual:
+                    out[y, x] = (v - m) * (v - m)
+                else:
+                    out[y, x] = max(m, 0.0)     # a sum of squares (running sums can round below 0)
+    return out
 
 
-def _pixel_values(ys, xs, cut, kmin, kmean_map, p, q, fx, fy, cx, cy, radius_m, rays, knoise):
-    """Per-pixel values (float64 1-D arrays) the region statistics need, at pixels (ys, xs)."""
-    z = cut[ys, xs].astype(np.float64)
-    if rays is None:
-        X = (xs - cx) * z / fx
-        Y = (ys - cy) * z / fy
-    else:
-        X = rays[0, ys, xs] * z
-        Y = rays[1, ys, xs] * z
-    pp, qq = p[ys, xs].astype(np.float64), q[ys, xs].astype(np.float64)
-    wn = np.sqrt(1.0 + pp ** 2 + qq ** 2)
-    # the inward normal of z(X, Y) (away from the camera) is (-p, -q, 1) / w
-    return {"z": z, "cx": X - radius_m * pp / wn, "cy": Y - radius_m * qq / wn, "cz": z + radius_m / wn,
-            "km": kmin[ys, xs].astype(np.float64), "kh": kmean_map[ys, xs].astype(np.float64),
-            "kn": knoise[ys, xs].astype(np.float64)}
+@numba.njit(cache=True, nogil=True)
+def _significant(kmin, kmean, knoise, noise_sigmas, lo, hi):
+    """(kmin where >= noise_sigmas * knoise, else NaN; float32 (H, W)) and the berry-convex mask
+    (bool (H, W): that value >= ``lo`` and kmean <= ``hi``)."""
+    H, W = kmin.shape
+    ks = np.full((H, W), np.nan, np.float32)
+    base = np.zeros((H, W), np.bool_)
+    for y in range(H):
+        for x in range(W):
+            k = kmin[y, x]
+            if k >= noise_sigmas * knoise[y, x]:
+                ks[y, x] = k
+                if k >= lo and kmean[y, x] <= hi:
+                    base[y, x] = True
+    return ks, base
 
 
-def _region_centres(lab, n, vals, f, radius_m, sigma_radii=0.25, min_sigma_px=1.6):
-    """Per label 0..n-1 (``lab`` (M,) int64 the label of each pixel of ``vals``, 0 = none):
-    (centre (n, 3), area / (pi r_px^2), cap height mm, mean smaller curvature, significance:
-    mean curvature over its noise std given the region's independent samples, isotropy: mean
-    smaller / mean larger principal curvature: 1 on a sphere, 0 on a cylinder)."""
-    z, km, kh = vals["z"], vals["km"], vals["kh"]
-    wt = np.maximum(km, 1e-6)
-    cnt = np.bincount(lab, minlength=n).astype(np.float64)
-    sw = np.bincount(lab, wt, minlength=n)
-    cen = np.stack([np.bincount(lab, wt * vals[c], minlength=n) for c in ("cx", "cy", "cz")], axis=1)
-    zmean = np.bincount(lab, z, minlength=n) / np.maximum(cnt, 1)
+@numba.njit(cache=True, nogil=True)
+def _region_sums(labels, n, cut, kmin, kmean, p, q, knoise, rays, use_rays, fx, fy, cx, cy, radius_m):
+    """Per label 0..n-1 of ``labels`` (H, W) int32, sums over its pixels (float64 (n,) each):
+    count, weight (the smaller curvature, >= 1e-6), weighted sphere centre x, y, z (each pixel's
+    surface point pushed one radius along the inward normal (-p, -q, 1) / w), depth, smaller,
+    mean principal curvature and noise curvature; and the depth min and max."""
+    H, W = labels.shape
+    cnt = np.zeros(n)
+    sw = np.zeros(n)
+    cen = np.zeros((n, 3))
+    zs = np.zeros(n)
+    kms = np.zeros(n)
+    khs = np.zeros(n)
+    kns = np.zeros(n)
     zmin = np.full(n, np.inf)
     zmax = np.full(n, -np.inf)
-    if lab.size:
-        o = np.argsort(lab, kind="stable")
-        ls, zs = lab[o], z[o]
-        starts = np.flatnonzero(np.r_[True, ls[1:] != ls[:-1]])
-        zmin[ls[starts]] = np.minimum.reduceat(zs, starts)
-        zmax[ls[starts]] = np.maximum.reduceat(zs, starts)
+    for y in range(H):
+        for x in range(W):
+            lab = labels[y, x]
+            if lab <= 0:
+                continue
+            z = np.float64(cut[y, x])
+            if use_rays:
+                X = np.float64(rays[0, y, x]) * z
+                Y = np.float64(rays[1, y, x]) * z
+            else:
+                X = (x - cx) * z / fx
+                Y = (y - cy) * z / fy
+            pp = np.float64(p[y, x])
+            qq = np.float64(q[y, x])
+            wn = np.sqrt(1.0 + pp * pp + qq * qq)
+            km = np.float64(kmin[y, x])
+            wt = max(km, 1e-6)
+            cnt[lab] += 1.0
+            sw[lab] += wt
+            cen[lab, 0] += wt * (X - radius_m * pp / wn)
+            cen[lab, 1] += wt * (Y - radius_m * qq / wn)
+            cen[lab, 2] += wt * (z + radius_m / wn)
+            zs[lab] += z
+            kms[lab] += km
+            khs[lab] += np.float64(kmean[y, x])
+            kns[lab] += np.float64(knoise[y, x])
+            if z < zmin[lab]:
+                zmin[lab] = z
+            if z > zmax[lab]:
+                zmax[lab] = z
+    return cnt, sw, cen, zs, kms, khs, kns, zmin, zmax
+
+
+def _region_centres(sums, f, radius_m, sigma_radii=0.25, min_sigma_px=1.6):
+    """From :func:`_region_sums`, per label: (centre (n, 3), area / (pi r_px^2), cap height mm,
+    mean smaller curvature, significance: mean curvature over its noise std given the region's
+    independent samples, isotropy: mean smaller / mean larger principal curvature: 1 on a
+    sphere, 0 on a cylinder)."""
+    cnt, sw, cen, zs, kms, khs, kns, zmin, zmax = sums
     with np.errstate(invalid="ignore", divide="ignore"):
         cen = cen / sw[:, None]
+        zmean = zs / np.maximum(cnt, 1)
         r_px = radius_m * f / zmean
         area = cnt / (np.pi * r_px ** 2)
-        kmean = np.bincount(lab, km, minlength=n) / cnt
-        kn = np.bincount(lab, vals["kn"], minlength=n) / cnt
+        kmean = kms / cnt
+        kn = kns / cnt
         n_eff = np.maximum(1.0, cnt / (4.0 * np.pi * np.maximum(sigma_radii * r_px, min_sigma_px) ** 2))
         signif = kmean / (kn / np.sqrt(n_eff))
-        kmax = 2.0 * np.bincount(lab, kh, minlength=n) / cnt - kmean
+        kmax = 2.0 * khs / cnt - kmean
         iso = kmean / kmax
     return cen, area, 1000.0 * (zmax - zmin), kmean, signif, iso
 
@@ -500,12 +654,10 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
     kmin, kmean, p, q, cut, knoise = curvature_maps(d, f, radius_m, sigma_radii=sigma_radii,
                                                     jump_radii=jump_radii, jump_slope=jump_slope,
                                                     min_sigma_px=min_sigma_px, step_sigmas=step_sigmas)
-    with np.errstate(invalid="ignore"):
-        kmin_sig = np.where(kmin >= np.float32(noise_sigmas) * knoise, kmin, np.float32(np.nan))
-        base = (kmin_sig >= np.float32(min_curvature_ratio / radius_m)) & (kmean <= np.float32(max_curvature_ratio / radius_m))
-    # every threshold's regions lie inside the lowest threshold's mask: gather its pixels once
-    ys, xs = np.nonzero(base)
-    vals = _pixel_values(ys, xs, cut, kmin, kmean, p, q, fx, fy, cx, cy, radius_m, rays, knoise)
+    kmin_sig, base = _significant(kmin, kmean, knoise, np.float32(noise_sigmas),
+                                  np.float32(min_curvature_ratio / radius_m), np.float32(max_curvature_ratio / radius_m))
+    use_rays = rays is not None
+    rays_a = np.ascontiguousarray(rays, np.float32) if use_rays else np.zeros((2, 1, 1), np.float32)
     # candidate regions at thresholds min_curvature_ratio * 2^k, k < levels: touching berries whose
     # regions join at the lowest threshold come apart at a higher one (their shared rim is less curved)
     cand_c, cand_area, cand_cap, cand_k, cand_lab, cand_sig = [], [], [], [], [], []
@@ -521,15 +673,16 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
         n, labels = cv2.connectedComponents(mask.view(np.uint8), connectivity=8, ltype=cv2.CV_32S)
         if n <= 1:
             break
-        c, a, cap, kk, sg, iso = _region_centres(labels[ys, xs].astype(np.int64), n, vals, f, radius_m,
-                                                 sigma_radii, min_sigma_px)
+        sums = _region_sums(labels, n, cut, kmin, kmean, p, q, knoise, rays_a, use_rays, float(fx), float(fy),
+                            float(cx), float(cy), float(radius_m))
+        c, a, cap, kk, sg, iso = _region_centres(sums, f, radius_m, sigma_radii, min_sigma_px)
         ok = ((np.arange(n) > 0) & (a >= min_area_ratio) & (a <= max_area_ratio) & np.all(np.isfinite(c), axis=1)
               & (sg >= min_significance) & (iso >= min_isotropy))
         cand_c.append(c[ok]); cand_area.append(a[ok]); cand_cap.append(cap[ok]); cand_k.append(kk[ok])
         cand_sig.append(sg[ok])
         cand_lab.append(np.full(int(ok.sum()), k))
         if want_mask:
-            berry_mask[ys, xs] |= ok[labels[ys, xs]]
+            berry_mask |= ok[labels]
         if k == 0:
             labels_out = labels
     if not cand_c:

@@ -31,7 +31,7 @@ import numpy as np
 
 from .autoencoder import PeakAutoencoder
 from .berries import Berries, centres_from_surface_points
-from .convexity import convex_berries
+from .convexity import _pool, convex_berries
 from .depth_filter import filter_frame, smooth_depth
 from .params import PipelineParams
 from .peaks import PersistencePeaks, significant_peaks
@@ -65,8 +65,9 @@ class DepthPeaks:
     * ``uv_color`` (N, 2) float64: that point (convexity entries: the fitted sphere's centre) in
       full-resolution colour pixels (NaN if behind).
     * ``filtered_depth`` (H, W) float32: the confidence/range-filtered depth (NaN removed).
-    * ``smoothed_depth`` (H, W) float32: its NaN-aware box mean, on which the peaks, their
-      depth and the autoencoder sub-maps are taken.
+    * ``smoothed_depth`` (H, W) float32: its NaN-aware ``smooth_px`` box mean, on which the
+      peaks, their depth and the autoencoder sub-maps are taken (a property: computed on first
+      access when the detector did not need it, e.g. convexity without the autoencoder).
     * ``timings_ms``: per-stage wall time.
     """
 
@@ -83,9 +84,10 @@ class DepthPeaks:
     points_d: np.ndarray
     uv_color: np.ndarray
     filtered_depth: np.ndarray | None = None
-    smoothed_depth: np.ndarray | None = None
+    _smoothed: np.ndarray | None = None
     timings_ms: dict = field(default_factory=dict)
     source: np.ndarray | None = None
+    smooth_px: int = 5
 
     def __post_init__(self):
         if self.source is None:
@@ -94,13 +96,19 @@ class DepthPeaks:
     def __len__(self) -> int:
         return int(self.u.shape[0])
 
+    @property
+    def smoothed_depth(self) -> np.ndarray | None:
+        if self._smoothed is None and self.filtered_depth is not None:
+            self._smoothed = smooth_depth(self.filtered_depth, self.smooth_px)
+        return self._smoothed
+
     def take(self, sel) -> "DepthPeaks":
         """Subset (boolean mask or indices), e.g. ``peaks.take(peaks.kept)``."""
         return DepthPeaks(self.u[sel], self.v[sel], self.depth_m[sel], self.persistence_mm[sel],
                           self.edge_distance_px[sel], self.edge_threshold_px[sel], self.ae_error[sel],
                           self.ae_threshold, self.kept[sel], self.reason[sel], self.points_d[sel],
-                          self.uv_color[sel], self.filtered_depth, self.smoothed_depth, dict(self.timings_ms),
-                          self.source[sel])
+                          self.uv_color[sel], self.filtered_depth, self._smoothed, dict(self.timings_ms),
+                          self.source[sel], self.smooth_px)
 
     @property
     def n_kept(self) -> int:
@@ -180,7 +188,12 @@ class DepthBerryDetector:
         use_pers = pp.method in ("persistence", "both") or calib is None
         use_cvx = pp.method in ("convexity", "both") and calib is not None
         t0 = time.perf_counter()
-        smooth = smooth_depth(depth_m, pp.smooth_px)
+        # the smoothed map serves the persistence peaks and the autoencoder; else it is made on demand
+        smooth = None
+        if use_pers:
+            smooth = smooth_depth(depth_m, pp.smooth_px)
+        elif self.autoencoder is not None:      # only the autoencoder needs it: made on the worker meanwhile
+            smooth = _pool().submit(smooth_depth, depth_m, pp.smooth_px)
         if use_pers:
             pk = significant_peaks(smooth, pp.min_persistence_mm)
             if pp.noise_ref_depth_m > 0 and len(pk):
@@ -261,6 +274,8 @@ class DepthBerryDetector:
         t3 = time.perf_counter()
         N = reason.size
         ae_err = np.full(N, np.nan)
+        if smooth is not None and not isinstance(smooth, np.ndarray):
+            smooth = smooth.result()
         ae_thr = float("nan")
         if self.autoencoder is not None:
             ae_thr = self.autoencoder.info.threshold(self.params.autoencoder.mad_factor)
@@ -272,7 +287,7 @@ class DepthBerryDetector:
         return DepthPeaks(u, v, dep, pers, edge_d, thr, ae_err, ae_thr, reason == "kept", reason, pts, uv,
                           depth_m, smooth,
                           {"peaks": 1e3 * (t1 - t0), "sdf": 1e3 * (t2 - t1), "convexity": 1e3 * (t3 - t2),
-                           "autoencoder": 1e3 * (t4 - t3)}, source)
+                           "autoencoder": 1e3 * (t4 - t3)}, source, pp.smooth_px)
 
     def detect(self, frame: Frame) -> DepthPeaks:
         """Filter the frame's depth by confidence (or IR) and range, then :meth:`detect_depth`."""
