@@ -108,3 +108,18 @@ def test_autoencoder_switch(note10_bag, tmp_path):
         assert main(["process", str(bag), "-o", str(out), "--detector", "peaks", "--no-mcap"] + flag) == 0
         used = json.loads((out / "summary.json").read_text())["config"]["autoencoder"]
         assert (used is None) if expect is None else used.endswith(expect)
+
+
+def test_registration_cache_reuses_per_calibration_object():
+    import dataclasses
+
+    from grape_yield_ros.core.params import RegistrationParams
+    from grape_yield_ros.core.pipeline import RegistrationCache
+    from synthbag import small_calibration
+
+    cache, calib, p = RegistrationCache(), small_calibration(), RegistrationParams()
+    r = cache.get(calib, p)
+    assert cache.get(calib, p) is r
+    other = dataclasses.replace(calib)  # equal values, another object: no ambiguous array comparison
+    assert cache.get(other, p) is not r
+    assert cache.get(calib, RegistrationParams(reverse_search_px=3)) is not r

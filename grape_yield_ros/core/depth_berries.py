@@ -313,8 +313,3 @@ def berries_from_peaks(peaks: DepthPeaks, prior_radius_m: float, *, kept_only: b
         score = np.ones(len(p))
     return Berries(centres, np.full(len(p), float(prior_radius_m)), p.uv_color, score, "peak")
 
-
-def peaks_to_berries(peaks: DepthPeaks, params: PipelineParams | None = None) -> Berries:
-    """:func:`berries_from_peaks` with ``params.berry.prior_radius_mm``."""
-    params = params or PipelineParams.defaults()
-    return berries_from_peaks(peaks, params.berry.prior_radius_mm / 1000.0)

@@ -57,17 +57,36 @@ def frame_cloud(frame: Frame, depth_m: np.ndarray, reg: Registration, reduction:
     return pts, cols
 
 
+class RegistrationCache:
+    """One :class:`Registration` per (calibration, registration params) object pair, kept
+    while they stay the same objects (frames of one input share their Calibration)."""
+
+    def __init__(self, size: int = 8):
+        self.size = size
+        self._hits: dict[tuple[int, int], tuple[Calibration, object, Registration]] = {}
+
+    def get(self, calib: Calibration, params) -> Registration:
+        key = (id(calib), id(params))
+        hit = self._hits.get(key)
+        if hit is None or hit[0] is not calib or hit[1] is not params:
+            if len(self._hits) >= self.size:
+                self._hits.clear()
+            hit = (calib, params, Registration(calib, params))
+            self._hits[key] = hit
+        return hit[2]
+
+
 class Pipeline:
     """Runs the enabled stages on frames.
 
     ``detector``: ``"peaks"`` (depth only) is what exists today; ``"yolo"`` and
     ``"fused"`` need the YOLO stage and are refused until it exists.
-    ``autoencoder``: path to the peak autoencoder ONNX, ``None`` for the configured or
-    shipped one, ``False`` to switch it off. ``cloud``: also build the coloured cloud.
+    The autoencoder follows ``params.autoencoder`` (``enabled``, ``model_path``).
+    ``cloud``: also build the coloured cloud.
     """
 
     def __init__(self, params: PipelineParams | None = None, detector: str = "peaks",
-                 autoencoder=None, cloud: bool = True):
+                 cloud: bool = True):
         from ..errors import GrapeYieldError
 
         if detector not in DETECTORS:
@@ -77,20 +96,13 @@ class Pipeline:
                                   f"have yet; use --detector peaks")
         self.params = params or PipelineParams.defaults()
         self.detector = detector
-        self.depth = DepthBerryDetector(self.params, model_path=autoencoder)
+        self.depth = DepthBerryDetector(self.params)
         self.cloud = cloud
-        self._registrations: dict[int, tuple[Calibration, Registration]] = {}
+        self._registrations = RegistrationCache()
 
     def registration(self, calib: Calibration) -> Registration:
         """The (cached) Registration for a calibration."""
-        key = id(calib)
-        hit = self._registrations.get(key)
-        if hit is None or hit[0] is not calib:
-            if len(self._registrations) > 8:
-                self._registrations.clear()
-            hit = (calib, Registration(calib, self.params.registration))
-            self._registrations[key] = hit
-        return hit[1]
+        return self._registrations.get(calib, self.params.registration)
 
     def process(self, frame: Frame) -> FrameResult:
         t0 = time.perf_counter()

@@ -13,8 +13,7 @@ import sys
 
 from ..core.depth_filter import filter_frame
 from ..core.params import DepthFilterParams, RegistrationParams
-from ..core.pipeline import frame_cloud
-from ..core.registration import Registration
+from ..core.pipeline import RegistrationCache, frame_cloud
 from .frame_node import RESULT_QOS, FrameNode, spin_node
 from .results import TOPIC_FILTERED, TOPIC_POINTS, cloud_msg, filtered_depth_msg
 
@@ -22,7 +21,7 @@ from .results import TOPIC_FILTERED, TOPIC_POINTS, cloud_msg, filtered_depth_msg
 class PointsNode(FrameNode):
     def __init__(self, **kw):
         super().__init__("points_node", (RegistrationParams, DepthFilterParams), **kw)
-        self._registration = None
+        self._registrations = RegistrationCache()
         self.pub_depth = self.create_publisher(self.types.cls("sensor_msgs/msg/Image"), TOPIC_FILTERED, RESULT_QOS)
         self.pub_points = self.create_publisher(self.types.cls("sensor_msgs/msg/PointCloud2"), TOPIC_POINTS,
                                                 RESULT_QOS)
@@ -30,12 +29,10 @@ class PointsNode(FrameNode):
     def on_frame(self, frame) -> None:
         p = self.cfg.params
         depth = filter_frame(frame, p.depth_filter)
-        key = (frame.calibration, p.registration)
-        if self._registration is None or self._registration[0] != key:
-            self._registration = (key, Registration(frame.calibration, p.registration))
+        reg = self._registrations.get(frame.calibration, p.registration)
         fid = frame.depth_frame_id
         self.pub_depth.publish(filtered_depth_msg(self.types, depth, frame.stamp_ns, fid))
-        pts, cols = frame_cloud(frame, depth, self._registration[1], p.registration.cloud_color_reduction)
+        pts, cols = frame_cloud(frame, depth, reg, p.registration.cloud_color_reduction)
         self.pub_points.publish(cloud_msg(self.types, pts, cols, frame.stamp_ns, fid))
 
 
