@@ -42,10 +42,11 @@ class FrameScore:
     ignored: int
 
 
-def _match(det_uv: np.ndarray, true_uv: np.ndarray, true_r_px: np.ndarray, gate: np.ndarray | None = None
-           ) -> dict[int, int]:
+def _match(det_uv: np.ndarray, true_uv: np.ndarray, true_r_px: np.ndarray, gate: np.ndarray | None = None,
+           key: np.ndarray | None = None) -> dict[int, int]:
     """Greedy nearest-first one-to-one matching of detections to truth within each truth radius
-    (and where ``gate`` (n_det, n_true) bool is given, only the pairs it allows)."""
+    (and where ``gate`` (n_det, n_true) bool is given, only the pairs it allows). Nearest by
+    image distance, or by ``key`` (n_det, n_true) where given."""
     if len(det_uv) == 0 or len(true_uv) == 0:
         return {}
     d = np.linalg.norm(det_uv[:, None, :] - true_uv[None, :, :], axis=2)
@@ -53,7 +54,7 @@ def _match(det_uv: np.ndarray, true_uv: np.ndarray, true_r_px: np.ndarray, gate:
     if gate is not None:
         ok &= gate
     cand = np.argwhere(ok)
-    order = np.argsort(d[ok], kind="stable")
+    order = np.argsort((d if key is None else key)[ok], kind="stable")
     out: dict[int, int] = {}
     used: set[int] = set()
     for i, j in cand[order]:
@@ -90,7 +91,14 @@ def score_frame(det_uv: np.ndarray, truth_frame: dict, *, min_visible: float = 0
         tr = np.array([b["radius_mm"] for b in berries]) * 1e-3
         dist = np.linalg.norm(xyz[:, None, :] - tc[None, :, :], axis=2)
         gate = ~(dist > depth_gate_radii * tr[None, :])           # unknown (NaN) centres: no gate
-    m = _match(det, uv, r_px, gate)
+        # nearest in 3D (in truth radii) first, so that a detection at a visible berry is not taken
+        # by a hidden one behind it whose centre happens to project nearer; unknown centres: in the
+        # image (in truth radii there too)
+        img = np.linalg.norm(det[:, None, :] - uv[None, :, :], axis=2) / np.maximum(r_px[None, :], 1e-9)
+        key = np.where(np.isfinite(dist), dist / tr[None, :], img)
+    else:
+        key = None
+    m = _match(det, uv, r_px, gate, key)
     tp = sum(1 for j in m.values() if counted[j])
     ignored = len(m) - tp
     fp = len(det) - len(m)

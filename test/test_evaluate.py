@@ -61,3 +61,11 @@ def test_a_detection_belongs_to_the_visible_berry_not_the_hidden_one_behind_it()
     # unknown 3D centre (NaN): the image alone decides
     s = score_frame(det, tf, det_xyz=np.full((1, 3), np.nan))
     assert (s.tp, s.ignored) == (0, 1)
+    # touching berries one behind the other: the hidden one (12 mm further) is within the 3D gate
+    # too, and nearer in the image; the detection is 1 mm from the front one's centre, so it is
+    # the front one's
+    tf["berries"][1] = dict(hidden, centre_m=[0, 0, 0.262])
+    s = score_frame(det, tf, det_xyz=np.array([[0.0, 0.0, 0.251]]))
+    assert (s.tp, s.fp, s.ignored) == (1, 0, 0)
+    s = score_frame(det, tf, det_xyz=np.array([[0.0, 0.0, 0.261]]))
+    assert (s.tp, s.fp, s.ignored) == (0, 0, 1)
