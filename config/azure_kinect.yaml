@@ -40,6 +40,14 @@
       convex_min_significance: 0.8
       convex_min_isotropy: 0.3
       convex_levels: 2
+      ir_domes: true
+      ir_min_response: 0.18
+      ir_min_ncc: 0.6
+      ir_max_residual: 0.22
+      ir_min_valid: 0.85
+      ir_max_behind: 0.3
+      ir_search_radii: 0.6
+      ir_min_radius_px: 4.5
       merge_radii: 1.0
       max_peaks: 2000
     edges:

@@ -108,6 +108,28 @@ def test_sample_bag_frames_are_gps_tagged(tmp_path):
     assert tot["precision"] >= 0.95 and tot["recall"] >= 0.8
 
 
+def test_azure_sample_bag_ir_domes_add_berries(tmp_path):
+    # the Azure Kinect sample bag through the CLI, with and without the IR domes (ir_domes.py):
+    # the domes find berries the depth alone misses, at no cost in precision (1.000 / 0.660 with,
+    # 1.000 / 0.451 without when written)
+    from pathlib import Path
+
+    bag = Path(__file__).resolve().parents[1] / "bags" / "azure_kinect_field.mcap"
+    truth = bag.with_name("azure_kinect_field.truth.json")
+    off = tmp_path / "off.yaml"
+    off.write_text("/**:\n  ros__parameters:\n    peaks:\n      ir_domes: false\n")
+    tot = {}
+    for name, extra in (("on", []), ("off", ["--params-file", str(off)])):
+        out = tmp_path / name
+        assert main(["process", str(bag), "-o", str(out), "--detector", "peaks", "--no-mcap"] + extra) == 0
+        score = tmp_path / f"{name}.json"
+        assert main(["evaluate", str(out), str(truth), "--json", str(score)]) == 0
+        tot[name] = json.loads(score.read_text())["total"]
+    assert tot["on"]["counted"] > 100
+    assert tot["on"]["precision"] >= 0.95 and tot["on"]["recall"] >= 0.6
+    assert tot["on"]["recall"] >= tot["off"]["recall"] + 0.1
+
+
 def test_autoencoder_switch(note10_bag, tmp_path):
     bag, _, _ = note10_bag
     for flag, expect in (([], None), (["--autoencoder"], "autoencoder.onnx")):

@@ -38,9 +38,10 @@ import numpy as np
 
 from . import figure, time_call
 
-NAMES = ("peaks_ms", "depth_stage_ms", "depth_stage_field_ms")
+NAMES = ("peaks_ms", "depth_stage_ms", "depth_stage_field_ms", "depth_stage_field_azure_ms")
 #: the bundled sample bag whose frames ``depth_stage_field_ms`` times (repository root, bags/)
 FIELD_BAG = Path(__file__).resolve().parents[2] / "bags" / "note10_field.mcap"
+AZURE_FIELD_BAG = FIELD_BAG.with_name("azure_kinect_field.mcap")
 H, W = 480, 640
 FX = FY = 520.0
 
@@ -252,10 +253,11 @@ def figures(quick: bool) -> list[dict]:
         candidates=len(res), scored_by_autoencoder=int(np.sum(np.isfinite(res.ae_error))),
         kept=res.n_kept, repeats=reps, **other))
     figs.append(field_figure(quick))
+    figs.append(field_figure(quick, AZURE_FIELD_BAG, "depth_stage_field_azure_ms"))
     return figs
 
 
-def field_figure(quick: bool, bag: Path = FIELD_BAG) -> dict:
+def field_figure(quick: bool, bag: Path = FIELD_BAG, name: str = "depth_stage_field_ms") -> dict:
     """``depth_stage_field_ms``: :meth:`DepthBerryDetector.detect` (profile defaults, shipped
     autoencoder when enabled) on each depth frame of ``bag``; median over frames of the per-frame
     median (``missing`` when the bag is not there, e.g. an installed package without the repo)."""
@@ -264,7 +266,7 @@ def field_figure(quick: bool, bag: Path = FIELD_BAG) -> dict:
     from ..core.params import profile_defaults
 
     if not Path(bag).is_file():
-        return figure("depth_stage_field_ms", float("nan"), "ms", "—", missing=str(bag))
+        return figure(name, float("nan"), "ms", "—", missing=str(bag))
     reader = FrameReader(bag)
     frames = [f.replace(color=None, color_compressed=None) for f in reader]
     params = profile_defaults(reader.profile)
@@ -277,11 +279,13 @@ def field_figure(quick: bool, bag: Path = FIELD_BAG) -> dict:
         kept.append(res.n_kept)
         stages.append(res.timings_ms)
     i = int(np.argsort(per_frame)[len(per_frame) // 2])
-    return figure("depth_stage_field_ms", float(np.median(per_frame)), "ms", "—",
+    return figure(name, float(np.median(per_frame)), "ms", "—",
                   note=f"filter + candidates (peaks.method {params.peaks.method}) + 3D"
                        + (" + autoencoder" if det.autoencoder is not None else "")
+                       + (" + IR domes" if reader.profile == "azure_kinect" and params.peaks.ir_domes else "")
                        + f" on the {len(frames)} depth frames of {Path(bag).name} (profile {reader.profile}); "
-                         "budget 20 ms (issue 4)",
+                       + ("budget 20 ms (issue 4)" if name == "depth_stage_field_ms" else
+                          "no budget of its own: 640x576 at 5 Hz, with the IR domes"),
                   per_frame_ms=[round(t, 3) for t in per_frame], kept_per_frame=kept,
                   median_frame_stages_ms={k: round(v, 3) for k, v in stages[i].items()},
                   shape=list(frames[0].depth_m.shape) if frames else None, repeats=reps)

@@ -13,6 +13,11 @@ filter (confidence / IR amplitude, range) -> berry candidates by ``peaks.method`
 * ``both``: the persistence peaks that lie in a berry-convex region, plus the regions no
   kept peak explains;
 
+plus, where the frame carries an active-IR image (Azure Kinect) and ``peaks.ir_domes`` is on
+(``convexity`` and ``both``), the shaded berry domes of IR * range^2 (:mod:`.ir_domes`) whose
+centre no berry found so far explains: the half-hidden berries whose depth cap is too small
+for the noise;
+
 -> at most ``peaks.max_peaks`` -> autoencoder outlier test (scale-normalised sub-maps for
 models that carry ``submap_radii``) -> 3D points in the depth optical frame (eq. 1) ->
 colour pixels (eq. 2-4) -> berry centres (eq. 9-10, prior radius).
@@ -33,6 +38,7 @@ from .autoencoder import PeakAutoencoder
 from .berries import Berries, centres_from_surface_points
 from .convexity import convex_berries, worker_pool
 from .depth_filter import filter_frame, smooth_depth
+from .ir_domes import ir_domes, new_berries
 from .params import PipelineParams
 from .peaks import PersistencePeaks, significant_peaks
 from .registration import backproject, project
@@ -60,7 +66,9 @@ class DepthPeaks:
       ``points_d`` the peak's surface point) or ``"convexity"`` (a berry-convex region,
       :mod:`.convexity`: ``u, v`` its sphere centre's pixel, ``points_d`` the point of the
       fitted sphere nearest the camera on the centre's ray, ``persistence_mm`` the region's
-      depth range, ``edge_distance_px`` NaN).
+      depth range, ``edge_distance_px`` NaN) or ``"ir_dome"`` (a shaded dome of the IR image,
+      :mod:`.ir_domes`: ``u, v`` its centre's pixel, ``points_d`` as for convexity,
+      ``persistence_mm`` and ``edge_distance_px`` NaN).
     * ``points_d`` (N, 3) float64: the peak's 3D point in the depth optical frame (m).
     * ``uv_color`` (N, 2) float64: that point (convexity entries: the fitted sphere's centre) in
       full-resolution colour pixels (NaN if behind).
@@ -172,7 +180,8 @@ class DepthBerryDetector:
             self._ray_cache = {key: hit}
         return hit
 
-    def detect_depth(self, depth_m: np.ndarray, calibration: Calibration | None = None) -> DepthPeaks:
+    def detect_depth(self, depth_m: np.ndarray, calibration: Calibration | None = None,
+                     ir: np.ndarray | None = None) -> DepthPeaks:
         """Berry candidates of an already filtered depth map (H, W) float32 metres, NaN = invalid.
 
         ``peaks.method``: the paper's persistence peaks (on the ``peaks.smooth_px`` mean, edge
@@ -180,6 +189,8 @@ class DepthBerryDetector:
         both (the peaks that are berry-convex at their pixel, plus the convex regions whose
         centre no kept peak explains). Convexity needs the calibration (the focal length
         turns the berry radius into pixels); without one only persistence peaks are found.
+        ``ir``: the frame's active-IR image (same pixels), if any: with ``peaks.ir_domes`` the
+        shaded domes of :mod:`.ir_domes` whose centre no convexity berry explains are added.
         """
         calib = calibration or self.calibration
         depth_m = np.asarray(depth_m, dtype=np.float32)
@@ -271,6 +282,33 @@ class DepthBerryDetector:
             reason = np.concatenate([reason, creason])
             pts, uv = np.concatenate([pts, apex]), np.concatenate([uv, cuv])
             source = np.concatenate([source, np.full(m, "convexity", dtype="<U11")])
+            t_ir = time.perf_counter()
+            if ir is not None and pp.ir_domes:
+                have = centres_from_surface_points(pts[reason == "kept"], R)
+                dm = ir_domes(depth_m, ir, cam, R, min_response=pp.ir_min_response, min_ncc=pp.ir_min_ncc,
+                              max_residual=pp.ir_max_residual, min_valid=pp.ir_min_valid,
+                              max_behind=pp.ir_max_behind, search_radii=pp.ir_search_radii,
+                              min_radius_px=pp.ir_min_radius_px, rays=self._rays(cam),
+                              apply_distortion=self.params.registration.apply_distortion)
+                take = new_berries(dm.centres_m, have, pp.merge_radii * R)
+                k = take.size
+                if k:
+                    icen = dm.centres_m[take]
+                    with np.errstate(invalid="ignore", divide="ignore"):
+                        iapex = icen - R * icen / np.linalg.norm(icen, axis=1, keepdims=True)
+                    iuv, _ = project(icen @ calib.R.T + calib.T, calib.color, self.params.registration.apply_distortion)
+                    u = np.concatenate([u, dm.uv[take, 0].astype(np.int32)])
+                    v = np.concatenate([v, dm.uv[take, 1].astype(np.int32)])
+                    dep = np.concatenate([dep, iapex[:, 2].astype(np.float32)])
+                    pers = np.concatenate([pers, np.full(k, np.nan)])
+                    edge_d = np.concatenate([edge_d, np.full(k, np.nan, np.float32)])
+                    thr = np.concatenate([thr, np.zeros(k)])
+                    reason = np.concatenate([reason, np.full(k, "kept", dtype="<U8")])
+                    pts, uv = np.concatenate([pts, iapex]), np.concatenate([uv, iuv])
+                    source = np.concatenate([source, np.full(k, "ir_dome", dtype="<U11")])
+            t_ir = time.perf_counter() - t_ir
+        else:
+            t_ir = 0.0
         ok = np.flatnonzero(reason == "kept")
         if ok.size > pp.max_peaks:       # strongest first already
             reason[ok[pp.max_peaks:]] = "cap"
@@ -290,7 +328,8 @@ class DepthBerryDetector:
         t4 = time.perf_counter()
         return DepthPeaks(u, v, dep, pers, edge_d, thr, ae_err, ae_thr, reason == "kept", reason, pts, uv,
                           depth_m, smooth,
-                          {"peaks": 1e3 * (t1 - t0), "sdf": 1e3 * (t2 - t1), "convexity": 1e3 * (t3 - t2),
+                          {"peaks": 1e3 * (t1 - t0), "sdf": 1e3 * (t2 - t1), "convexity": 1e3 * (t3 - t2 - t_ir),
+                           "ir_domes": 1e3 * t_ir,
                            "autoencoder": 1e3 * (t4 - t3)}, source, pp.smooth_px)
 
     def detect(self, frame: Frame) -> DepthPeaks:
@@ -298,7 +337,7 @@ class DepthBerryDetector:
         t0 = time.perf_counter()
         depth = filter_frame(frame, self.params.depth_filter)
         t1 = time.perf_counter()
-        out = self.detect_depth(depth, frame.calibration or self.calibration)
+        out = self.detect_depth(depth, frame.calibration or self.calibration, ir=frame.ir)
         out.timings_ms = {"filter": 1e3 * (t1 - t0), **out.timings_ms}
         return out
 

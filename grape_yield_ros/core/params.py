@@ -235,6 +235,27 @@ class PeakParams(StageParams):
                                             "only: ~0)", lo=0.0, hi=1.0)
     convex_levels: int = param(2, "convexity: regions are taken at thresholds convex_min_curvature * 2^k, k < this "
                                   "(touching berries joined at the lowest come apart higher)", lo=1, hi=6)
+    ir_domes: bool = param(True, "where the frame carries an active-IR image (Azure Kinect), also find berries as "
+                                 "shaded domes in IR * range^2 (core/ir_domes.py): a diffuse sphere lit from the "
+                                 "camera is bright at its centre and dark at its silhouette, half-hidden or not. Added "
+                                 "to the convexity berries ('convexity' and 'both' only)")
+    ir_min_response: float = param(0.18, "IR domes: smallest centre-surround contrast of a candidate ((centre - "
+                                         "surround) / surround of IR * range^2 at the expected berry radius)",
+                                   lo=0.0, hi=10.0)
+    ir_min_ncc: float = param(0.6, "IR domes: smallest correlation of the candidate's own pixels with the Lambert dome "
+                                   "sqrt(1 - rho^2)", lo=-1.0, hi=1.0)
+    ir_max_residual: float = param(0.22, "IR domes: largest RMS residual of the dome fit, as a fraction of its peak",
+                                   lo=0.0, hi=10.0)
+    ir_min_valid: float = param(0.85, "IR domes: smallest fraction of the dome's disk with valid depth (a berry is "
+                                      "solid; netting and cane edges are not)", lo=0.0, hi=1.0)
+    ir_max_behind: float = param(0.3, "IR domes: largest fraction of the disk more than 1.5 prior radii behind the "
+                                      "candidate's surface (background seen past it: not one berry's disk)",
+                                 lo=0.0, hi=1.0)
+    ir_search_radii: float = param(0.6, "IR domes: the dome's centre is searched this many radii around the contrast "
+                                        "peak (on a partly hidden berry the peak sits on the visible part)",
+                                   lo=0.0, hi=2.0)
+    ir_min_radius_px: float = param(4.5, "IR domes: looked for only where the expected berry radius is at least this "
+                                         "many px", lo=0.0, hi=100.0, unit="px")
     merge_radii: float = param(1.0, "candidates whose sphere centres are closer than this many prior radii are one "
                                     "berry", lo=0.0, hi=5.0)
     max_peaks: int = param(2000, "keep at most this many peaks (the most persistent) after the edge filter, which "

@@ -1,0 +1,362 @@
+"""Berries as shaded domes in the ToF camera's active-IR image (profiles that record one).
+
+A ToF camera lights the scene from beside its lens, so a diffuse surface returns an
+amplitude ``A = albedo * cos(incidence) / range^2``. Multiplied by ``range^2`` the
+amplitude is ``albedo * cos(incidence)``, and a sphere seen from a distance much larger
+than its radius shows ``cos(incidence) = sqrt(1 - rho^2)`` (``rho``: distance from the
+sphere's centre pixel over its radius in pixels): a dome, bright at the centre and dark
+at the silhouette, whose radius the depth predicts (``r_px = R f / z``). Each berry is
+its own dome even where a nearer berry hides part of it, so the shading shows berries
+that the depth alone cannot (at the Azure Kinect's 2 mm noise a half-hidden berry's
+visible cap is a curvature signal of SNR 1-2, :mod:`.convexity`).
+
+The detector:
+
+1. ``a = IR * range^2`` on the valid depth pixels;
+2. candidates: in bands of the expected radius ``r`` (from each pixel's depth), the
+   centre-surround contrast ``(G(CENTRE_SIGMA r) - G(SURROUND_SIGMA r)) / G(SURROUND_SIGMA r)``
+   of ``a`` (NaN-aware Gaussian means), local maxima over ``NMS_RADII r`` at least
+   ``min_response``. Only where ``r >= min_radius_px``;
+3. a masked dome fit per candidate, over centre offsets up to ``search_radii r``: the disk's
+   pixels nearer than the candidate's surface by more than ``OCCLUDER_RADII R`` are its
+   occluder, those more than ``BEHIND_RADII R`` farther are background; the rest (its own
+   pixels, at least ``MIN_OWN`` of the disk) are fitted by ``k sqrt(1 - rho^2)``. Kept when
+   the correlation with the dome is at least ``min_ncc``, the fit's RMS residual is at most
+   ``max_residual`` of ``k``, at least ``min_valid`` of the disk has depth (a berry is solid;
+   netting and cane edges are not) and at most ``max_behind`` of it is background.
+   Every test is relative: no absolute amplitude, so IR gain and albedo do not matter;
+4. the centre: on the ray of the fitted centre pixel, at the median over its own pixels
+   of ``z + R sqrt(1 - rho^2)``.
+
+Callers add the domes whose centre is not within a berry radius of one they already have.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+from numba import njit
+
+from .registration import backproject
+from .types import CameraModel
+
+CENTRE_SIGMA = 0.21     #: centre Gaussian, fraction of r (at least 0.8 px)
+SURROUND_SIGMA = 0.64   #: surround Gaussian, fraction of r
+NMS_RADII = 0.6         #: candidates are local maxima over a (2 * NMS_RADII r + 1) square
+BAND_RATIO = 2 ** 0.75  #: radius bands: r_l = 3 px * BAND_RATIO^l, each pixel in the band nearest its r
+OCCLUDER_RADII = 0.5    #: disk pixels nearer than the candidate's surface by this x R: an occluder
+BEHIND_RADII = 1.5      #: ... farther by this x R: background seen past the berry
+MIN_OWN = 0.3           #: the dome's own pixels must be at least this fraction of its disk
+
+
+@dataclass
+class IrDomes:
+    """The accepted domes of one frame, strongest contrast first (N of them).
+
+    ``centres_m`` (N, 3) sphere centres in the depth optical frame; ``uv`` (N, 2) their depth
+    pixel; ``response`` (N,) the centre-surround contrast; ``ncc`` (N,) the dome correlation;
+    ``candidates``: how many candidates were tested.
+    """
+
+    centres_m: np.ndarray
+    uv: np.ndarray
+    response: np.ndarray
+    ncc: np.ndarray
+    candidates: int = 0
+
+    def __len__(self) -> int:
+        return int(self.centres_m.shape[0])
+
+
+def _nan_blur(vw: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur of the stacked (value * weight, weight) planes; wide kernels on the image
+    halved (2x2 means), then bilinear back up."""
+    if sigma < 3.0:
+        return cv2.GaussianBlur(vw, (0, 0), sigma)
+    H, W = vw.shape[:2]
+    h = cv2.resize(vw, ((W + 1) // 2, (H + 1) // 2), interpolation=cv2.INTER_AREA)
+    return cv2.resize(cv2.GaussianBlur(h, (0, 0), np.sqrt(sigma ** 2 - 0.25) / 2), (W, H),
+                      interpolation=cv2.INTER_LINEAR)
+
+
+@njit(cache=True, nogil=True)
+def _prepare(depth, ir, rx, ry, pinhole, fx, fy, cx, cy, radius_m, vw, d, r_px, boxes, lo, hi, min_r):
+    """One pass: vw = (IR * range^2, 1) on valid pixels (0 elsewhere), d = depth (NaN where not
+    valid), r_px = expected berry radius, boxes[l] = bounding box (y0, y1, x0, x1) of radius
+    band l's pixels (y0 > y1: empty) and the count of each band (returned)."""
+    H, W = depth.shape
+    n = np.zeros(lo.size, np.int64)
+    f = 0.5 * (fx + fy)
+    for y in range(H):
+        for x in range(W):
+            z = depth[y, x]
+            amp = np.float32(ir[y, x])
+            if not (z > 0) or not (amp > 0):
+                vw[y, x, 0] = 0.0
+                vw[y, x, 1] = 0.0
+                d[y, x] = np.nan
+                r_px[y, x] = 0.0
+                continue
+            if pinhole:
+                nx, ny = (x - cx) / fx, (y - cy) / fy
+            else:
+                nx, ny = rx[y, x], ry[y, x]
+            vw[y, x, 0] = amp * z * z * (1.0 + nx * nx + ny * ny)
+            vw[y, x, 1] = 1.0
+            d[y, x] = z
+            r = radius_m * f / z
+            r_px[y, x] = r
+            if r < min_r:
+                continue
+            for k in range(lo.size):
+                if r > lo[k] and r <= hi[k]:
+                    n[k] += 1
+                    boxes[k, 0] = min(boxes[k, 0], y)
+                    boxes[k, 1] = max(boxes[k, 1], y)
+                    boxes[k, 2] = min(boxes[k, 2], x)
+                    boxes[k, 3] = max(boxes[k, 3], x)
+                    break
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _band_response(c, s, r_px, lo, hi, min_r, y0, x0, resp, half, nms):
+    """resp = (centre - surround) / surround where r_px is in (lo, hi] and >= min_r."""
+    for y in range(c.shape[0]):
+        for x in range(c.shape[1]):
+            r = r_px[y0 + y, x0 + x]
+            if r > lo and r <= hi and r >= min_r:
+                cm = c[y, x, 0] / max(c[y, x, 1], 1e-4)
+                sm = s[y, x, 0] / max(s[y, x, 1], 1e-4)
+                resp[y0 + y, x0 + x] = (cm - sm) / max(sm, 1e-12)
+                half[y0 + y, x0 + x] = nms
+
+
+@njit(cache=True, nogil=True)
+def _maxima(resp, half, min_response):
+    """Pixels whose response is at least min_response and the largest in their (2 half + 1) square."""
+    H, W = resp.shape
+    xs, ys = [], []
+    for y in range(H):
+        for x in range(W):
+            v = resp[y, x]
+            if not v >= min_response:
+                continue
+            h = half[y, x]
+            best = True
+            for yy in range(max(y - h, 0), min(y + h + 1, H)):
+                for xx in range(max(x - h, 0), min(x + h + 1, W)):
+                    if resp[yy, xx] > v:
+                        best = False
+                        break
+                if not best:
+                    break
+            if best:
+                xs.append(x)
+                ys.append(y)
+    return np.array(xs, dtype=np.int64), np.array(ys, dtype=np.int64)
+
+
+def _bands(min_radius_px: float, max_radius_px: float) -> np.ndarray:
+    """The radius bands (lo, hi] that reach min_radius_px .. max_radius_px, and their centres."""
+    hb = np.sqrt(BAND_RATIO)
+    rl = 3.0 * BAND_RATIO ** np.arange(16)
+    keep = (rl * hb >= min_radius_px) & (rl / hb <= max_radius_px)
+    return np.c_[rl / hb, rl * hb, rl][keep]
+
+
+def dome_candidates(vw: np.ndarray, r_px: np.ndarray, bands: np.ndarray, boxes: np.ndarray, counts: np.ndarray,
+                    min_response: float, min_radius_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Centre-surround maxima of ``vw[..., 0]`` (weights ``vw[..., 1]``) at the radius band of each
+    pixel -> (x, y, response)."""
+    H, W = r_px.shape
+    resp = np.full((H, W), -1.0, np.float32)
+    half = np.zeros((H, W), np.int64)
+    for (lo, hi, rl), (by0, by1, bx0, bx1), n in zip(bands, boxes, counts):
+        if n < 10:
+            continue
+        # only the band's bounding box (and the blurs' reach around it) is filtered
+        m = int(np.ceil(3 * SURROUND_SIGMA * rl))
+        y0, y1, x0, x1 = max(by0 - m, 0), min(by1 + m + 1, H), max(bx0 - m, 0), min(bx1 + m + 1, W)
+        crop = np.ascontiguousarray(vw[y0:y1, x0:x1])
+        _band_response(_nan_blur(crop, max(0.8, CENTRE_SIGMA * rl)), _nan_blur(crop, SURROUND_SIGMA * rl),
+                       r_px, lo, hi, min_radius_px, y0, x0, resp, half, int(round(NMS_RADII * rl)))
+    xs, ys = _maxima(resp, half, np.float32(min_response))
+    return xs, ys, resp[ys, xs]
+
+
+@njit(cache=True, nogil=True)
+def _dome_at(a, d, uc, vc, r, z, R, occ_tol, behind, min_own, res):
+    """The dome of radius r px centred on pixel (uc, vc) against the candidate's surface depth z:
+    res[:4] = ncc (-2: too few own pixels), residual / peak, valid fraction, behind fraction."""
+    H, W = a.shape
+    rw = int(np.ceil(r))
+    n_disk = 0
+    n_valid = 0
+    n_far = 0
+    n = 0
+    sa = 0.0
+    st = 0.0
+    saa = 0.0
+    stt = 0.0
+    sat = 0.0
+    for yy in range(vc - rw, vc + rw + 1):
+        for xx in range(uc - rw, uc + rw + 1):
+            rho2 = ((xx - uc) ** 2 + (yy - vc) ** 2) / (r * r)
+            if rho2 > 1.0:
+                continue
+            n_disk += 1
+            if yy < 0 or yy >= H or xx < 0 or xx >= W:
+                continue
+            dz = d[yy, xx]
+            av = a[yy, xx]
+            if not (dz == dz) or av <= 0:
+                continue
+            n_valid += 1
+            if dz < z - occ_tol * R:
+                continue
+            if dz > z + behind * R:
+                n_far += 1
+                continue
+            t = np.sqrt(1.0 - rho2)
+            n += 1
+            sa += av
+            st += t
+            saa += av * av
+            stt += t * t
+            sat += av * t
+    res[0] = -2.0
+    if n < 6 or n < min_own * n_disk:
+        return
+    va = saa - sa * sa / n
+    vt = stt - st * st / n
+    if va <= 0 or vt <= 0:
+        return
+    k = sat / stt
+    res[0] = (sat - sa * st / n) / np.sqrt(va * vt)
+    res[1] = np.sqrt(max(saa - 2 * k * sat + k * k * stt, 0.0) / n) / max(k, 1e-12)
+    res[2] = n_valid / n_disk
+    res[3] = n_far / n_disk
+
+
+@njit(cache=True, nogil=True)
+def _fit_domes(a, d, xs, ys, rs, R, search, occ_tol, behind, min_own, min_valid, out):
+    """Per candidate, the best dome over centre offsets up to search * r (a 2 px grid, then the
+    8 neighbours of its best): out[i] = ncc, residual, valid, behind, uc, vc, zc (ncc = -2: no fit)."""
+    H, W = a.shape
+    cur = np.empty(4)
+    for i in range(xs.size):
+        out[i, 0] = -2.0
+        x, y, r = xs[i], ys[i], rs[i]
+        z = d[y, x]
+        s = int(np.ceil(search * r))
+        rw = int(np.ceil(r))
+        # every disk searched lies inside the disk of radius r + s: too few valid pixels there, no fit
+        big = r + s
+        n_big = 0
+        for yy in range(max(y - rw - s, 0), min(y + rw + s + 1, H)):
+            for xx in range(max(x - rw - s, 0), min(x + rw + s + 1, W)):
+                if (xx - x) ** 2 + (yy - y) ** 2 <= big * big and d[yy, xx] == d[yy, xx] and a[yy, xx] > 0:
+                    n_big += 1
+        if n_big < min_valid * np.pi * (r - 1.0) ** 2:
+            continue
+        bu, bv = x, y
+        for step in (2, 1):
+            cu, cv = bu, bv
+            lim = s if step == 2 else 1
+            for dv in range(-lim, lim + 1, step):
+                for du in range(-lim, lim + 1, step):
+                    uc, vc = cu + du, cv + dv
+                    if (uc - x) ** 2 + (vc - y) ** 2 > s * s:
+                        continue
+                    _dome_at(a, d, uc, vc, r, z, R, occ_tol, behind, min_own, cur)
+                    if cur[0] > out[i, 0]:
+                        out[i, :4] = cur
+                        out[i, 4] = uc
+                        out[i, 5] = vc
+                        bu, bv = uc, vc
+        if out[i, 0] <= -2.0:
+            continue
+        uc, vc = int(out[i, 4]), int(out[i, 5])
+        buf = np.empty((2 * rw + 1) ** 2)
+        m = 0
+        for yy in range(max(vc - rw, 0), min(vc + rw + 1, H)):
+            for xx in range(max(uc - rw, 0), min(uc + rw + 1, W)):
+                rho2 = ((xx - uc) ** 2 + (yy - vc) ** 2) / (r * r)
+                dz = d[yy, xx]
+                if rho2 > 1.0 or not (dz == dz) or a[yy, xx] <= 0:
+                    continue
+                if dz < z - occ_tol * R or dz > z + behind * R:
+                    continue
+                buf[m] = dz + R * np.sqrt(1.0 - rho2)
+                m += 1
+        out[i, 6] = np.median(buf[:m])
+
+
+def ir_domes(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: float, *,
+             min_response: float = 0.18, min_ncc: float = 0.6, max_residual: float = 0.22,
+             min_valid: float = 0.85, max_behind: float = 0.3, search_radii: float = 0.6,
+             min_radius_px: float = 4.5, rays: np.ndarray | None = None,
+             apply_distortion: bool = True) -> IrDomes:
+    """Berry domes of one frame: ``depth_m`` (H, W) float32 metres, NaN = invalid (already
+    filtered); ``ir`` (H, W) the active-IR image of the same pixels (any scale); ``rays``:
+    (2, H, W) undistorted normalised rays, or None (pinhole). See the module docstring."""
+    depth_m = np.asarray(depth_m, dtype=np.float32)
+    ir = np.asarray(ir)
+    if ir.shape != depth_m.shape:
+        raise ValueError(f"IR image {ir.shape} and depth map {depth_m.shape} must have the same size")
+    empty = IrDomes(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+    H, W = depth_m.shape
+    if H * W == 0:
+        return empty
+    focal = 0.5 * (cam.fx + cam.fy)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        zmin = np.nanmin(np.where(depth_m > 0, depth_m, np.nan)) if np.any(depth_m > 0) else np.nan
+    if not np.isfinite(zmin):
+        return empty
+    bands = _bands(min_radius_px, radius_m * focal / zmin)
+    boxes = np.tile(np.array([[H, -1, W, -1]], np.int64), (len(bands), 1))
+    vw = np.empty((H, W, 2), np.float32)
+    d = np.empty((H, W), np.float32)
+    r_px = np.empty((H, W), np.float32)
+    pinhole = rays is None
+    rx = np.zeros((1, 1), np.float32) if pinhole else np.ascontiguousarray(rays[0], dtype=np.float32)
+    ry = np.zeros((1, 1), np.float32) if pinhole else np.ascontiguousarray(rays[1], dtype=np.float32)
+    counts = _prepare(depth_m, np.ascontiguousarray(ir), rx, ry, pinhole, float(cam.fx), float(cam.fy),
+                      float(cam.cx), float(cam.cy), float(radius_m), vw, d, r_px, boxes,
+                      np.ascontiguousarray(bands[:, 0]), np.ascontiguousarray(bands[:, 1]), float(min_radius_px))
+    xs, ys, resp = dome_candidates(vw, r_px, bands, boxes, counts, min_response, min_radius_px)
+    if xs.size == 0:
+        return empty
+    order = np.argsort(-resp, kind="stable")
+    xs, ys, resp = xs[order], ys[order], resp[order]
+    rs = r_px[ys, xs].astype(np.float64)
+    fit = np.empty((xs.size, 7))
+    _fit_domes(vw[..., 0], d, xs.astype(np.int64), ys.astype(np.int64), rs, float(radius_m), float(search_radii),
+               OCCLUDER_RADII, BEHIND_RADII, MIN_OWN, float(min_valid), fit)
+    ok = ((fit[:, 0] >= min_ncc) & (fit[:, 1] <= max_residual) & (fit[:, 2] >= min_valid)
+          & (fit[:, 3] <= max_behind))
+    fit, resp = fit[ok], resp[ok]
+    if not len(fit):
+        return IrDomes(empty.centres_m, empty.uv, empty.response, empty.ncc, int(xs.size))
+    centres = backproject(fit[:, 4], fit[:, 5], fit[:, 6], cam, apply_distortion)
+    return IrDomes(centres, fit[:, 4:6].copy(), resp.astype(np.float64), fit[:, 0].copy(), int(xs.size))
+
+
+def new_berries(centres_m: np.ndarray, have_m: np.ndarray, min_distance_m: float) -> np.ndarray:
+    """Indices of the finite ``centres_m`` (in order) farther than ``min_distance_m`` from every
+    finite centre in ``have_m`` and from every earlier one taken."""
+    taken: list[int] = []
+    have = np.asarray(have_m, dtype=np.float64).reshape(-1, 3)
+    pool = [have[np.all(np.isfinite(have), axis=1)]]
+    for i, c in enumerate(np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)):
+        if not np.all(np.isfinite(c)):
+            continue
+        allc = np.vstack(pool)
+        if len(allc) and np.min(np.linalg.norm(allc - c, axis=1)) < min_distance_m:
+            continue
+        taken.append(i)
+        pool.append(c[None])
+    return np.asarray(taken, dtype=np.int64)

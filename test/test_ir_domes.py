@@ -1,0 +1,135 @@
+"""Berries as shaded domes in the active-IR image (core/ir_domes.py): properties that could fail.
+
+Scenes are ray-cast analytically into an Azure-Kinect-like pinhole camera; the IR image is the
+diffuse return of a light at the camera, ``albedo * cos(incidence) / range^2``.
+"""
+
+import numpy as np
+import pytest
+
+from grape_yield_ros.core.depth_berries import DepthBerryDetector
+from grape_yield_ros.core.ir_domes import ir_domes, new_berries
+from grape_yield_ros.core.params import PipelineParams
+from grape_yield_ros.core.types import Calibration, CameraModel
+
+H, W, F = 288, 320, 505.0
+CX, CY = W / 2, H / 2
+R = 0.007
+CAM = CameraModel(W, H, np.array([[F, 0, CX], [0, F, CY], [0, 0, 1.0]]), np.zeros(5), "plumb_bob")
+
+
+def render(spheres, leaf_z=0.9, leaf_albedo=0.5, speckle=0.0, depth_noise=0.002, ir_noise=20.0, seed=0):
+    """(depth m float32, IR uint16) of spheres [(centre, radius, albedo)] before a leaf plane;
+    Gaussian depth noise (m) and IR noise (counts; a berry's dome peaks at about 500)."""
+    rng = np.random.default_rng(seed)
+    vv, uu = np.mgrid[0:H, 0:W].astype(np.float64)
+    d = np.stack([(uu - CX) / F, (vv - CY) / F, np.ones((H, W))], axis=-1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    t = leaf_z / d[..., 2]                                   # range along the unit ray
+    cos = d[..., 2].copy()
+    alb = leaf_albedo * (1 + speckle * rng.standard_normal((H, W)))
+    for c, r, a in spheres:
+        c = np.asarray(c, float)
+        b = d @ c
+        disc = b ** 2 - (c @ c - r ** 2)
+        ts = np.where(disc > 0, b - np.sqrt(np.maximum(disc, 0)), np.inf)
+        hit = ts < t
+        n = (d * np.where(hit, ts, 0)[..., None] - c) / r
+        t = np.where(hit, ts, t)
+        cos = np.where(hit, -np.sum(n * d, axis=-1), cos)
+        alb = np.where(hit, a, alb)
+    z = t * d[..., 2] + rng.normal(0, depth_noise, (H, W))
+    ir = np.clip(alb * np.clip(cos, 0, 1) / (t / 0.3) ** 2 * 3000 + rng.normal(0, ir_noise, (H, W)), 0, 65535)
+    return z.astype(np.float32), ir.astype(np.uint16)
+
+
+def calib():
+    return Calibration(color=CAM, depth=CAM, R=np.eye(3), T=np.zeros(3))
+
+
+# a bunch face at 0.55 m (r = 6.4 px): a row of three berries in front, and behind them, half
+# hidden, a fourth one
+FRONT = [(-0.014, 0.0, 0.55), (0.0, 0.0, 0.55), (0.014, 0.0, 0.55)]
+HIDDEN = (0.007, 0.011, 0.562)
+
+
+def bunch(**kw):
+    return render([(c, R, 0.55) for c in FRONT] + [(HIDDEN, R, 0.55)], **kw)
+
+
+def test_finds_the_berries_and_the_half_hidden_one_behind_them():
+    z, ir = bunch()
+    dm = ir_domes(z, ir, CAM, R)
+    want = np.array(FRONT + [HIDDEN])
+    dist = np.linalg.norm(dm.centres_m[:, None] - want[None], axis=2)
+    assert np.all(dist.min(axis=0) < 0.5 * R)                # every berry, its centre within R / 2
+    assert np.all(dist.min(axis=1) < R)                       # nothing else
+
+
+def test_the_detector_adds_the_hidden_berry_that_the_depth_alone_misses():
+    z, ir = bunch()
+    p = PipelineParams.defaults()
+    det = DepthBerryDetector(p, calib(), model_path=False)
+    from grape_yield_ros.core.berries import centres_from_surface_points
+
+    def found(res):
+        k = res.take(res.kept)
+        c = centres_from_surface_points(k.points_d, R)
+        return np.linalg.norm(c - np.array(HIDDEN), axis=1).min() < 0.5 * R if len(c) else False, k
+
+    hid_depth, k_depth = found(det.detect_depth(z))
+    hid_both, k_both = found(det.detect_depth(z, ir=ir))
+    assert not hid_depth and hid_both
+    assert set(k_both.source) <= {"convexity", "ir_dome"} and "ir_dome" in set(k_both.source)
+    assert len(k_both) == 4                                   # no duplicate of a berry already found
+    off = DepthBerryDetector(p.replace(**{"peaks.ir_domes": False}), calib(), model_path=False)
+    assert len(off.detect_depth(z, ir=ir).take(off.detect_depth(z, ir=ir).kept)) == len(k_depth)
+
+
+def test_a_speckled_leaf_netting_and_a_cane_are_no_domes():
+    # a leaf at berry range, its albedo speckled 20 %; a netting of 1.5 mm strings; a 6 mm cane
+    z, ir = render([], leaf_z=0.55, speckle=0.2, seed=3)
+    vv, uu = np.mgrid[0:H, 0:W]
+    z2, ir2 = render([], leaf_z=0.9, seed=4)
+    net = ((uu % 25) < 1) | ((vv % 25) < 1)
+    z2 = np.where(net, z2 - 0.3, np.nan).astype(np.float32)    # strings 0.6 m away, nothing valid behind
+    cane = [((x, -0.02, 0.55), 0.003, 0.5) for x in np.arange(-0.05, 0.05, 0.0015)]
+    z3, ir3 = render(cane, leaf_z=0.9, seed=5)
+    for zz, ii in ((z, ir), (z2, ir2), (z3, ir3)):
+        assert len(ir_domes(zz, ii, CAM, R)) == 0
+
+
+def test_no_absolute_amplitude_matters():
+    z, ir = bunch(seed=7)
+    a = ir_domes(z, ir, CAM, R)
+    b = ir_domes(z, (ir.astype(np.float64) * 7).astype(np.float32), CAM, R)
+    assert len(a) == len(b) == 4
+    np.testing.assert_allclose(a.centres_m, b.centres_m, atol=1e-6)
+
+
+def test_new_berries_takes_only_centres_not_yet_explained():
+    have = np.array([[0.0, 0.0, 0.5], [np.nan, np.nan, np.nan]])
+    c = np.array([[0.0, 0.0, 0.503], [0.02, 0.0, 0.5], [0.021, 0.0, 0.5], [np.nan, np.nan, np.nan]])
+    assert new_berries(c, have, R).tolist() == [1]
+    assert new_berries(c[:2], np.zeros((0, 3)), R).tolist() == [0, 1]
+
+
+@pytest.mark.parametrize("case", ["nan", "zero_ir", "tiny", "constant", "noise"])
+def test_bad_input_gives_an_empty_or_sane_result(case):
+    z, ir = bunch()
+    if case == "nan":
+        z = np.full_like(z, np.nan)
+    elif case == "zero_ir":
+        ir = np.zeros_like(ir)
+    elif case == "tiny":
+        z, ir = z[:1, :1], ir[:1, :1]
+    elif case == "constant":
+        z, ir = np.full_like(z, 0.6), np.full_like(ir, 1000)
+    elif case == "noise":
+        rng = np.random.default_rng(0)
+        z = rng.uniform(0.5, 0.7, z.shape).astype(np.float32)
+        ir = rng.integers(0, 65535, ir.shape).astype(np.uint16)
+    dm = ir_domes(z, ir, CAM, R)
+    assert len(dm) == 0
+    with pytest.raises(ValueError, match="same size"):
+        ir_domes(z, ir[:, :-1] if ir.shape[1] > 1 else np.zeros((2, 2)), CAM, R)
