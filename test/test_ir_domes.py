@@ -86,6 +86,27 @@ def test_the_detector_adds_the_hidden_berry_that_the_depth_alone_misses():
     assert len(off.detect_depth(z, ir=ir).take(off.detect_depth(z, ir=ir).kept)) == len(k_depth)
 
 
+def test_a_known_berry_explains_its_pixels_for_the_dome_behind_it():
+    # a berry at 0.56 m; over a quarter of its disk, something as bright and at its depth (no depth
+    # cue to tell them apart), inside the disk of a known berry in front: with that berry known, its
+    # pixels are the dome's occluder and the dome fits; without, they spoil the fit
+    hidden, known = np.array([0.0, 0.0, 0.56]), np.array([-0.009, 0.0, 0.552])
+    vv, uu = np.mgrid[0:H, 0:W]
+    ku, kv, kr = F * known[0] / known[2] + CX, F * known[1] / known[2] + CY, F * R / known[2]
+    patch = (uu - ku) ** 2 + (vv - kv) ** 2 <= kr ** 2
+    for seed in range(4):
+        z, ir = render([(hidden, R, 0.55)], seed=seed)
+        rng = np.random.default_rng(seed)
+        z = np.where(patch, 0.554 + rng.normal(0, 0.002, z.shape), z).astype(np.float32)
+        ir = np.where(patch, np.median(ir[(uu - CX) ** 2 + (vv - CY) ** 2 < 9]), ir).astype(np.uint16)
+        kw = dict(min_response=0.0, min_ncc=0.8)
+        assert len(ir_domes(z, ir, CAM, R, **kw)) == 0
+        dm = ir_domes(z, ir, CAM, R, known_m=known[None], **kw)
+        assert len(dm) == 1 and np.linalg.norm(dm.centres_m[0] - hidden) < 0.5 * R and dm.ncc[0] > 0.9
+        # and the known berry itself is never returned again
+        assert np.linalg.norm(dm.centres_m - known, axis=1).min() > R
+
+
 def test_a_speckled_leaf_netting_and_a_cane_are_no_domes():
     # a leaf at berry range, its albedo speckled 20 %; a netting of 1.5 mm strings; a 6 mm cane
     z, ir = render([], leaf_z=0.55, speckle=0.2, seed=3)

@@ -38,7 +38,7 @@ from .autoencoder import PeakAutoencoder
 from .berries import Berries, centres_from_surface_points
 from .convexity import convex_berries, worker_pool
 from .depth_filter import filter_frame, smooth_depth
-from .ir_domes import ir_domes, new_berries
+from .ir_domes import ir_domes
 from .params import PipelineParams
 from .peaks import PersistencePeaks, significant_peaks
 from .registration import backproject, project
@@ -289,16 +289,16 @@ class DepthBerryDetector:
                               max_residual=pp.ir_max_residual, min_valid=pp.ir_min_valid,
                               max_behind=pp.ir_max_behind, search_radii=pp.ir_search_radii,
                               min_radius_px=pp.ir_min_radius_px, rays=self._rays(cam),
-                              apply_distortion=self.params.registration.apply_distortion)
-                take = new_berries(dm.centres_m, have, pp.merge_radii * R)
-                k = take.size
+                              apply_distortion=self.params.registration.apply_distortion, known_m=have,
+                              merge_radii=pp.merge_radii)
+                k = len(dm)
                 if k:
-                    icen = dm.centres_m[take]
+                    icen = dm.centres_m
                     with np.errstate(invalid="ignore", divide="ignore"):
                         iapex = icen - R * icen / np.linalg.norm(icen, axis=1, keepdims=True)
                     iuv, _ = project(icen @ calib.R.T + calib.T, calib.color, self.params.registration.apply_distortion)
-                    u = np.concatenate([u, dm.uv[take, 0].astype(np.int32)])
-                    v = np.concatenate([v, dm.uv[take, 1].astype(np.int32)])
+                    u = np.concatenate([u, dm.uv[:, 0].astype(np.int32)])
+                    v = np.concatenate([v, dm.uv[:, 1].astype(np.int32)])
                     dep = np.concatenate([dep, iapex[:, 2].astype(np.float32)])
                     pers = np.concatenate([pers, np.full(k, np.nan)])
                     edge_d = np.concatenate([edge_d, np.full(k, np.nan, np.float32)])

@@ -18,17 +18,20 @@ The detector:
    of ``a`` (NaN-aware Gaussian means), local maxima over ``NMS_RADII r`` at least
    ``min_response``. Only where ``r >= min_radius_px``;
 3. a masked dome fit per candidate, over centre offsets up to ``search_radii r``: the disk's
-   pixels nearer than the candidate's surface by more than ``OCCLUDER_RADII R`` are its
-   occluder, those more than ``BEHIND_RADII R`` farther are background; the rest (its own
+   pixels nearer than the candidate's surface by more than ``OCCLUDER_RADII R``, or inside
+   the disk of a known berry in front of it, are its occluder (at 2 mm of depth noise two
+   touching berries are not told apart by depth, but a berry already found explains its
+   pixels), those more than ``BEHIND_RADII R`` farther are background; the rest (its own
    pixels, at least ``MIN_OWN`` of the disk) are fitted by ``k sqrt(1 - rho^2)``. Kept when
    the correlation with the dome is at least ``min_ncc``, the fit's RMS residual is at most
    ``max_residual`` of ``k``, at least ``min_valid`` of the disk has depth (a berry is solid;
    netting and cane edges are not) and at most ``max_behind`` of it is background.
    Every test is relative: no absolute amplitude, so IR gain and albedo do not matter;
 4. the centre: on the ray of the fitted centre pixel, at the median over its own pixels
-   of ``z + R sqrt(1 - rho^2)``.
-
-Callers add the domes whose centre is not within a berry radius of one they already have.
+   of ``z + R sqrt(1 - rho^2)``; a dome within ``merge_radii R`` of a known berry or of a
+   stronger dome is that berry;
+5. once more for the candidates refused, with the domes found as known berries too (a berry
+   half hidden behind two found ones).
 """
 
 from __future__ import annotations
@@ -39,16 +42,18 @@ import cv2
 import numpy as np
 from numba import njit
 
-from .registration import backproject
+from .registration import backproject, project
 from .types import CameraModel
 
-CENTRE_SIGMA = 0.21     #: centre Gaussian, fraction of r (at least 0.8 px)
-SURROUND_SIGMA = 0.64   #: surround Gaussian, fraction of r
-NMS_RADII = 0.6         #: candidates are local maxima over a (2 * NMS_RADII r + 1) square
+CENTRE_SIGMA = 0.15     #: centre Gaussian, fraction of r (at least 0.8 px)
+SURROUND_SIGMA = 0.55   #: surround Gaussian, fraction of r
+NMS_RADII = 0.3         #: candidates are local maxima over a (2 * NMS_RADII r + 1) square
 BAND_RATIO = 2 ** 0.75  #: radius bands: r_l = 3 px * BAND_RATIO^l, each pixel in the band nearest its r
 OCCLUDER_RADII = 0.5    #: disk pixels nearer than the candidate's surface by this x R: an occluder
 BEHIND_RADII = 1.5      #: ... farther by this x R: background seen past the berry
 MIN_OWN = 0.3           #: the dome's own pixels must be at least this fraction of its disk
+CLAIM_SHRINK = 0.9      #: a known berry explains the pixels within this x its radius of its centre ...
+CLAIM_RADII = 0.5       #: ... for a candidate whose surface is farther than its centre - this x R
 
 
 @dataclass
@@ -73,7 +78,7 @@ class IrDomes:
 def _nan_blur(vw: np.ndarray, sigma: float) -> np.ndarray:
     """Gaussian blur of the stacked (value * weight, weight) planes; wide kernels on the image
     halved (2x2 means), then bilinear back up."""
-    if sigma < 3.0:
+    if sigma < 2.5:
         return cv2.GaussianBlur(vw, (0, 0), sigma)
     H, W = vw.shape[:2]
     h = cv2.resize(vw, ((W + 1) // 2, (H + 1) // 2), interpolation=cv2.INTER_AREA)
@@ -188,7 +193,21 @@ def dome_candidates(vw: np.ndarray, r_px: np.ndarray, bands: np.ndarray, boxes: 
 
 
 @njit(cache=True, nogil=True)
-def _dome_at(a, d, uc, vc, r, z, R, occ_tol, behind, min_own, res):
+def _claim(claim, us, vs, zs, rs, shrink):
+    """Each known berry claims the pixels of its disk (shrunk by CLAIM_SHRINK) at its centre depth."""
+    H, W = claim.shape
+    for i in range(us.size):
+        u, v, z, r = us[i], vs[i], zs[i], rs[i] * shrink
+        if not (r > 0) or not (z > 0):
+            continue
+        for yy in range(max(int(np.floor(v - r)), 0), min(int(np.ceil(v + r)) + 1, H)):
+            for xx in range(max(int(np.floor(u - r)), 0), min(int(np.ceil(u + r)) + 1, W)):
+                if (xx - u) ** 2 + (yy - v) ** 2 <= r * r and z < claim[yy, xx]:
+                    claim[yy, xx] = z
+
+
+@njit(cache=True, nogil=True)
+def _dome_at(a, d, claim, uc, vc, r, z, R, occ_tol, behind, min_own, claim_tol, res):
     """The dome of radius r px centred on pixel (uc, vc) against the candidate's surface depth z:
     res[:4] = ncc (-2: too few own pixels), residual / peak, valid fraction, behind fraction."""
     H, W = a.shape
@@ -215,7 +234,7 @@ def _dome_at(a, d, uc, vc, r, z, R, occ_tol, behind, min_own, res):
             if not (dz == dz) or av <= 0:
                 continue
             n_valid += 1
-            if dz < z - occ_tol * R:
+            if dz < z - occ_tol * R or claim[yy, xx] < z + claim_tol * R:
                 continue
             if dz > z + behind * R:
                 n_far += 1
@@ -242,15 +261,23 @@ def _dome_at(a, d, uc, vc, r, z, R, occ_tol, behind, min_own, res):
 
 
 @njit(cache=True, nogil=True)
-def _fit_domes(a, d, xs, ys, rs, R, search, occ_tol, behind, min_own, min_valid, out):
+def _fit_domes(a, d, claim, xs, ys, rs, R, search, occ_tol, behind, min_own, min_valid, claim_tol, out):
     """Per candidate, the best dome over centre offsets up to search * r (a 2 px grid, then the
     8 neighbours of its best): out[i] = ncc, residual, valid, behind, uc, vc, zc (ncc = -2: no fit)."""
     H, W = a.shape
     cur = np.empty(4)
+    zb = np.empty(9)
     for i in range(xs.size):
         out[i, 0] = -2.0
         x, y, r = xs[i], ys[i], rs[i]
-        z = d[y, x]
+        # the candidate's surface depth: the median of its valid 3x3 (one pixel's noise is 2 mm)
+        nz = 0
+        for yy in range(max(y - 1, 0), min(y + 2, H)):
+            for xx in range(max(x - 1, 0), min(x + 2, W)):
+                if d[yy, xx] == d[yy, xx]:
+                    zb[nz] = d[yy, xx]
+                    nz += 1
+        z = np.median(zb[:nz])
         s = int(np.ceil(search * r))
         rw = int(np.ceil(r))
         # every disk searched lies inside the disk of radius r + s: too few valid pixels there, no fit
@@ -271,7 +298,7 @@ def _fit_domes(a, d, xs, ys, rs, R, search, occ_tol, behind, min_own, min_valid,
                     uc, vc = cu + du, cv + dv
                     if (uc - x) ** 2 + (vc - y) ** 2 > s * s:
                         continue
-                    _dome_at(a, d, uc, vc, r, z, R, occ_tol, behind, min_own, cur)
+                    _dome_at(a, d, claim, uc, vc, r, z, R, occ_tol, behind, min_own, claim_tol, cur)
                     if cur[0] > out[i, 0]:
                         out[i, :4] = cur
                         out[i, 4] = uc
@@ -288,7 +315,7 @@ def _fit_domes(a, d, xs, ys, rs, R, search, occ_tol, behind, min_own, min_valid,
                 dz = d[yy, xx]
                 if rho2 > 1.0 or not (dz == dz) or a[yy, xx] <= 0:
                     continue
-                if dz < z - occ_tol * R or dz > z + behind * R:
+                if dz < z - occ_tol * R or dz > z + behind * R or claim[yy, xx] < z + claim_tol * R:
                     continue
                 buf[m] = dz + R * np.sqrt(1.0 - rho2)
                 m += 1
@@ -298,11 +325,15 @@ def _fit_domes(a, d, xs, ys, rs, R, search, occ_tol, behind, min_own, min_valid,
 def ir_domes(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: float, *,
              min_response: float = 0.18, min_ncc: float = 0.6, max_residual: float = 0.22,
              min_valid: float = 0.85, max_behind: float = 0.3, search_radii: float = 0.6,
-             min_radius_px: float = 4.5, rays: np.ndarray | None = None,
-             apply_distortion: bool = True) -> IrDomes:
-    """Berry domes of one frame: ``depth_m`` (H, W) float32 metres, NaN = invalid (already
-    filtered); ``ir`` (H, W) the active-IR image of the same pixels (any scale); ``rays``:
-    (2, H, W) undistorted normalised rays, or None (pinhole). See the module docstring."""
+             min_radius_px: float = 4.5, rays: np.ndarray | None = None, apply_distortion: bool = True,
+             known_m: np.ndarray | None = None, merge_radii: float = 1.0) -> IrDomes:
+    """The berry domes of one frame that no known berry explains: ``depth_m`` (H, W) float32
+    metres, NaN = invalid (already filtered); ``ir`` (H, W) the active-IR image of the same
+    pixels (any scale); ``rays``: (2, H, W) undistorted normalised rays, or None (pinhole);
+    ``known_m`` (K, 3): centres of the berries found otherwise (depth optical frame): a dome
+    within ``merge_radii`` radii of one (or of a stronger dome) is the same berry, and their
+    disks' pixels are occluders to the domes behind them. See the module docstring."""
+    merge_m = merge_radii * radius_m
     depth_m = np.asarray(depth_m, dtype=np.float32)
     ir = np.asarray(ir)
     if ir.shape != depth_m.shape:
@@ -333,16 +364,42 @@ def ir_domes(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: fl
     order = np.argsort(-resp, kind="stable")
     xs, ys, resp = xs[order], ys[order], resp[order]
     rs = r_px[ys, xs].astype(np.float64)
-    fit = np.empty((xs.size, 7))
-    _fit_domes(vw[..., 0], d, xs.astype(np.int64), ys.astype(np.int64), rs, float(radius_m), float(search_radii),
-               OCCLUDER_RADII, BEHIND_RADII, MIN_OWN, float(min_valid), fit)
-    ok = ((fit[:, 0] >= min_ncc) & (fit[:, 1] <= max_residual) & (fit[:, 2] >= min_valid)
-          & (fit[:, 3] <= max_behind))
-    fit, resp = fit[ok], resp[ok]
-    if not len(fit):
+    xs, ys = xs.astype(np.int64), ys.astype(np.int64)
+    known = np.asarray(known_m if known_m is not None else np.zeros((0, 3)), dtype=np.float64).reshape(-1, 3)
+    known = known[np.all(np.isfinite(known), axis=1) & (known[:, 2] > 0)]
+    claim = np.full((H, W), np.inf, np.float32)
+    a = vw[..., 0]
+    todo = np.arange(xs.size)
+    took_c, took_i, fits = [], [], []
+    for _ in range(2):
+        # the berries known so far explain their pixels; a second pass refits the candidates the
+        # first refused, with the domes it found explaining theirs too (a berry half hidden behind
+        # two found ones)
+        new = np.vstack([known] + took_c) if took_c else known
+        if len(new):
+            uv, _ = project(new, cam, apply_distortion)
+            _claim(claim, uv[:, 0], uv[:, 1], new[:, 2], radius_m * focal / new[:, 2], CLAIM_SHRINK)
+        fit = np.empty((todo.size, 7))
+        _fit_domes(a, d, claim, xs[todo], ys[todo], rs[todo], float(radius_m), float(search_radii),
+                   OCCLUDER_RADII, BEHIND_RADII, MIN_OWN, float(min_valid), CLAIM_RADII, fit)
+        ok = ((fit[:, 0] >= min_ncc) & (fit[:, 1] <= max_residual) & (fit[:, 2] >= min_valid)
+              & (fit[:, 3] <= max_behind))
+        if ok.any():
+            c = backproject(fit[ok, 4], fit[ok, 5], fit[ok, 6], cam, apply_distortion)
+            have = np.vstack([known] + took_c) if took_c else known
+            take = new_berries(c, have, merge_m)
+            took_c.append(c[take])
+            took_i.append(todo[ok][take])
+            fits.append(fit[ok][take])
+        todo = todo[~ok]
+        if not todo.size or not ok.any():
+            break
+    if not took_c:
         return IrDomes(empty.centres_m, empty.uv, empty.response, empty.ncc, int(xs.size))
-    centres = backproject(fit[:, 4], fit[:, 5], fit[:, 6], cam, apply_distortion)
-    return IrDomes(centres, fit[:, 4:6].copy(), resp.astype(np.float64), fit[:, 0].copy(), int(xs.size))
+    idx, fit, centres = np.concatenate(took_i), np.vstack(fits), np.vstack(took_c)
+    order = np.argsort(-resp[idx], kind="stable")
+    return IrDomes(centres[order], fit[order, 4:6].copy(), resp[idx][order].astype(np.float64),
+                   fit[order, 0].copy(), int(xs.size))
 
 
 def new_berries(centres_m: np.ndarray, have_m: np.ndarray, min_distance_m: float) -> np.ndarray:
