@@ -47,7 +47,8 @@
       ir_min_valid: 0.85
       ir_max_behind: 0.3
       ir_search_radii: 0.6
-      ir_min_radius_px: 4.5
+      ir_min_radius_px: 4.0
+      ir_small_radius: 0.7
       merge_radii: 1.0
       max_peaks: 2000
     edges:

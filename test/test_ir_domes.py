@@ -86,6 +86,19 @@ def test_the_detector_adds_the_hidden_berry_that_the_depth_alone_misses():
     assert len(off.detect_depth(z, ir=ir).take(off.detect_depth(z, ir=ir).kept)) == len(k_depth)
 
 
+def test_small_berries_are_found_by_the_smaller_domes():
+    # three 4.5 mm berries (a small-berried bunch, or seedless ones among normal ones): at the prior
+    # 7 mm radius no dome fits them; the second, smaller radius finds each
+    small = [((x, 0.0, 0.55), 0.0045, 0.55) for x in (-0.012, 0.0, 0.012)]
+    want = np.array([c for c, _, _ in small])
+    for seed in range(3):
+        z, ir = render(small, seed=seed)
+        assert len(ir_domes(z, ir, CAM, R, radius_ratios=(1.0,))) == 0
+        dm = ir_domes(z, ir, CAM, R)
+        assert len(dm) == 3 and np.all(dm.radius_m < R)
+        assert np.all(np.linalg.norm(dm.centres_m[:, None] - want[None], axis=2).min(axis=0) < 0.0045 / 2)
+
+
 def test_a_known_berry_explains_its_pixels_for_the_dome_behind_it():
     # a berry at 0.56 m; over a quarter of its disk, something as bright and at its depth (no depth
     # cue to tell them apart), inside the disk of a known berry in front: with that berry known, its

@@ -110,8 +110,8 @@ def test_sample_bag_frames_are_gps_tagged(tmp_path):
 
 def test_azure_sample_bag_ir_domes_add_berries(tmp_path):
     # the Azure Kinect sample bag through the CLI, with and without the IR domes (ir_domes.py):
-    # the domes find berries the depth alone misses, at no cost in precision (1.000 / 0.660 with,
-    # 1.000 / 0.451 without when written)
+    # the domes find berries the depth alone misses, at no cost in precision (precision / recall
+    # 0.993 / 0.948 with, 1.000 / 0.451 without when written)
     from pathlib import Path
 
     bag = Path(__file__).resolve().parents[1] / "bags" / "azure_kinect_field.mcap"
@@ -126,8 +126,8 @@ def test_azure_sample_bag_ir_domes_add_berries(tmp_path):
         assert main(["evaluate", str(out), str(truth), "--json", str(score)]) == 0
         tot[name] = json.loads(score.read_text())["total"]
     assert tot["on"]["counted"] > 100
-    assert tot["on"]["precision"] >= 0.95 and tot["on"]["recall"] >= 0.6
-    assert tot["on"]["recall"] >= tot["off"]["recall"] + 0.1
+    assert tot["on"]["precision"] >= 0.95 and tot["on"]["recall"] >= 0.85
+    assert tot["on"]["recall"] >= tot["off"]["recall"] + 0.3
 
 
 def test_autoencoder_switch(note10_bag, tmp_path):

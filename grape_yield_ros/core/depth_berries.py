@@ -289,6 +289,7 @@ class DepthBerryDetector:
                               max_residual=pp.ir_max_residual, min_valid=pp.ir_min_valid,
                               max_behind=pp.ir_max_behind, search_radii=pp.ir_search_radii,
                               min_radius_px=pp.ir_min_radius_px, rays=self._rays(cam),
+                              radius_ratios=(1.0, pp.ir_small_radius) if pp.ir_small_radius > 0 else (1.0,),
                               apply_distortion=self.params.registration.apply_distortion, known_m=have,
                               merge_radii=pp.merge_radii)
                 k = len(dm)

@@ -31,7 +31,9 @@ The detector:
    of ``z + R sqrt(1 - rho^2)``; a dome within ``merge_radii R`` of a known berry or of a
    stronger dome is that berry;
 5. once more for the candidates refused, with the domes found as known berries too (a berry
-   half hidden behind two found ones).
+   half hidden behind two found ones);
+6. all of it again for domes of a smaller radius (``radius_ratios``): small berries, and the
+   visible crescent of a berry mostly hidden, which a dome of the full radius does not fit.
 """
 
 from __future__ import annotations
@@ -58,17 +60,19 @@ CLAIM_RADII = 0.5       #: ... for a candidate whose surface is farther than its
 
 @dataclass
 class IrDomes:
-    """The accepted domes of one frame, strongest contrast first (N of them).
+    """The accepted domes of one frame, in the order found (N of them).
 
     ``centres_m`` (N, 3) sphere centres in the depth optical frame; ``uv`` (N, 2) their depth
     pixel; ``response`` (N,) the centre-surround contrast; ``ncc`` (N,) the dome correlation;
-    ``candidates``: how many candidates were tested.
+    ``radius_m`` (N,) the dome radius it was found at; ``candidates``: how many candidates
+    were tested.
     """
 
     centres_m: np.ndarray
     uv: np.ndarray
     response: np.ndarray
     ncc: np.ndarray
+    radius_m: np.ndarray
     candidates: int = 0
 
     def __len__(self) -> int:
@@ -87,12 +91,10 @@ def _nan_blur(vw: np.ndarray, sigma: float) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def _prepare(depth, ir, rx, ry, pinhole, fx, fy, cx, cy, radius_m, vw, d, r_px, boxes, lo, hi, min_r):
+def _prepare(depth, ir, rx, ry, pinhole, fx, fy, cx, cy, radius_m, vw, d, r_px):
     """One pass: vw = (IR * range^2, 1) on valid pixels (0 elsewhere), d = depth (NaN where not
-    valid), r_px = expected berry radius, boxes[l] = bounding box (y0, y1, x0, x1) of radius
-    band l's pixels (y0 > y1: empty) and the count of each band (returned)."""
+    valid), r_px = expected radius in px of a berry of radius_m (0 where not valid)."""
     H, W = depth.shape
-    n = np.zeros(lo.size, np.int64)
     f = 0.5 * (fx + fy)
     for y in range(H):
         for x in range(W):
@@ -111,8 +113,18 @@ def _prepare(depth, ir, rx, ry, pinhole, fx, fy, cx, cy, radius_m, vw, d, r_px, 
             vw[y, x, 0] = amp * z * z * (1.0 + nx * nx + ny * ny)
             vw[y, x, 1] = 1.0
             d[y, x] = z
-            r = radius_m * f / z
-            r_px[y, x] = r
+            r_px[y, x] = radius_m * f / z
+
+
+@njit(cache=True, nogil=True)
+def _band_boxes(r_px, lo, hi, min_r, boxes):
+    """boxes[l] = bounding box (y0, y1, x0, x1) of the pixels whose radius is in band l and at
+    least min_r; returns each band's pixel count."""
+    H, W = r_px.shape
+    n = np.zeros(lo.size, np.int64)
+    for y in range(H):
+        for x in range(W):
+            r = r_px[y, x]
             if r < min_r:
                 continue
             for k in range(lo.size):
@@ -323,22 +335,24 @@ def _fit_domes(a, d, claim, xs, ys, rs, R, search, occ_tol, behind, min_own, min
 
 
 def ir_domes(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: float, *,
-             min_response: float = 0.18, min_ncc: float = 0.6, max_residual: float = 0.22,
-             min_valid: float = 0.85, max_behind: float = 0.3, search_radii: float = 0.6,
-             min_radius_px: float = 4.5, rays: np.ndarray | None = None, apply_distortion: bool = True,
-             known_m: np.ndarray | None = None, merge_radii: float = 1.0) -> IrDomes:
+             radius_ratios: tuple = (1.0, 0.7), min_response: float = 0.18, min_ncc: float = 0.6,
+             max_residual: float = 0.22, min_valid: float = 0.85, max_behind: float = 0.3,
+             search_radii: float = 0.6, min_radius_px: float = 4.0, rays: np.ndarray | None = None,
+             apply_distortion: bool = True, known_m: np.ndarray | None = None,
+             merge_radii: float = 1.0) -> IrDomes:
     """The berry domes of one frame that no known berry explains: ``depth_m`` (H, W) float32
     metres, NaN = invalid (already filtered); ``ir`` (H, W) the active-IR image of the same
-    pixels (any scale); ``rays``: (2, H, W) undistorted normalised rays, or None (pinhole);
-    ``known_m`` (K, 3): centres of the berries found otherwise (depth optical frame): a dome
-    within ``merge_radii`` radii of one (or of a stronger dome) is the same berry, and their
-    disks' pixels are occluders to the domes behind them. See the module docstring."""
-    merge_m = merge_radii * radius_m
+    pixels (any scale); ``radius_m``: the prior berry radius; domes of ``radius_ratios`` x that
+    are looked for, in that order; ``rays``: (2, H, W) undistorted normalised rays, or None
+    (pinhole); ``known_m`` (K, 3): centres of the berries found otherwise (depth optical frame,
+    of the prior radius): a dome within ``merge_radii`` prior radii of one (or of a dome found
+    before it) is the same berry, and their disks' pixels are occluders to the domes behind
+    them. See the module docstring."""
     depth_m = np.asarray(depth_m, dtype=np.float32)
     ir = np.asarray(ir)
     if ir.shape != depth_m.shape:
         raise ValueError(f"IR image {ir.shape} and depth map {depth_m.shape} must have the same size")
-    empty = IrDomes(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0), np.zeros(0))
+    empty = IrDomes(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0))
     H, W = depth_m.shape
     if H * W == 0:
         return empty
@@ -347,59 +361,71 @@ def ir_domes(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: fl
         zmin = np.nanmin(np.where(depth_m > 0, depth_m, np.nan)) if np.any(depth_m > 0) else np.nan
     if not np.isfinite(zmin):
         return empty
-    bands = _bands(min_radius_px, radius_m * focal / zmin)
-    boxes = np.tile(np.array([[H, -1, W, -1]], np.int64), (len(bands), 1))
     vw = np.empty((H, W, 2), np.float32)
     d = np.empty((H, W), np.float32)
     r_px = np.empty((H, W), np.float32)
     pinhole = rays is None
     rx = np.zeros((1, 1), np.float32) if pinhole else np.ascontiguousarray(rays[0], dtype=np.float32)
     ry = np.zeros((1, 1), np.float32) if pinhole else np.ascontiguousarray(rays[1], dtype=np.float32)
-    counts = _prepare(depth_m, np.ascontiguousarray(ir), rx, ry, pinhole, float(cam.fx), float(cam.fy),
-                      float(cam.cx), float(cam.cy), float(radius_m), vw, d, r_px, boxes,
-                      np.ascontiguousarray(bands[:, 0]), np.ascontiguousarray(bands[:, 1]), float(min_radius_px))
-    xs, ys, resp = dome_candidates(vw, r_px, bands, boxes, counts, min_response, min_radius_px)
-    if xs.size == 0:
-        return empty
-    order = np.argsort(-resp, kind="stable")
-    xs, ys, resp = xs[order], ys[order], resp[order]
-    rs = r_px[ys, xs].astype(np.float64)
-    xs, ys = xs.astype(np.int64), ys.astype(np.int64)
+    _prepare(depth_m, np.ascontiguousarray(ir), rx, ry, pinhole, float(cam.fx), float(cam.fy), float(cam.cx),
+             float(cam.cy), float(radius_m), vw, d, r_px)
+    a = vw[..., 0]
     known = np.asarray(known_m if known_m is not None else np.zeros((0, 3)), dtype=np.float64).reshape(-1, 3)
     known = known[np.all(np.isfinite(known), axis=1) & (known[:, 2] > 0)]
     claim = np.full((H, W), np.inf, np.float32)
-    a = vw[..., 0]
-    todo = np.arange(xs.size)
-    took_c, took_i, fits = [], [], []
-    for _ in range(2):
-        # the berries known so far explain their pixels; a second pass refits the candidates the
-        # first refused, with the domes it found explaining theirs too (a berry half hidden behind
-        # two found ones)
-        new = np.vstack([known] + took_c) if took_c else known
-        if len(new):
-            uv, _ = project(new, cam, apply_distortion)
-            _claim(claim, uv[:, 0], uv[:, 1], new[:, 2], radius_m * focal / new[:, 2], CLAIM_SHRINK)
-        fit = np.empty((todo.size, 7))
-        _fit_domes(a, d, claim, xs[todo], ys[todo], rs[todo], float(radius_m), float(search_radii),
-                   OCCLUDER_RADII, BEHIND_RADII, MIN_OWN, float(min_valid), CLAIM_RADII, fit)
-        ok = ((fit[:, 0] >= min_ncc) & (fit[:, 1] <= max_residual) & (fit[:, 2] >= min_valid)
-              & (fit[:, 3] <= max_behind))
-        if ok.any():
+
+    def explain(c: np.ndarray, r_m: float) -> None:
+        if len(c):
+            uv, _ = project(c, cam, apply_distortion)
+            _claim(claim, uv[:, 0], uv[:, 1], c[:, 2], r_m * focal / c[:, 2], CLAIM_SHRINK)
+
+    explain(known, radius_m)
+    have = [known]
+    out_c, out_uv, out_resp, out_ncc, out_r = [], [], [], [], []
+    n_cand = 0
+    for ratio in radius_ratios:
+        R_s = float(radius_m * ratio)
+        r_s = r_px * np.float32(ratio)
+        bands = _bands(min_radius_px, R_s * focal / zmin)
+        if not len(bands):
+            continue
+        boxes = np.tile(np.array([[H, -1, W, -1]], np.int64), (len(bands), 1))
+        counts = _band_boxes(r_s, np.ascontiguousarray(bands[:, 0]), np.ascontiguousarray(bands[:, 1]),
+                             float(min_radius_px), boxes)
+        xs, ys, resp = dome_candidates(vw, r_s, bands, boxes, counts, min_response, min_radius_px)
+        n_cand += int(xs.size)
+        order = np.argsort(-resp, kind="stable")
+        xs, ys, resp = xs[order].astype(np.int64), ys[order].astype(np.int64), resp[order]
+        rs = r_s[ys, xs].astype(np.float64)
+        todo = np.arange(xs.size)
+        for _ in range(2):
+            # the berries known so far explain their pixels; a second pass refits the candidates the
+            # first refused, with the domes it found explaining theirs too (a berry half hidden behind
+            # two found ones)
+            if not todo.size:
+                break
+            fit = np.empty((todo.size, 7))
+            _fit_domes(a, d, claim, xs[todo], ys[todo], rs[todo], R_s, float(search_radii),
+                       OCCLUDER_RADII, BEHIND_RADII, MIN_OWN, float(min_valid), CLAIM_RADII, fit)
+            ok = ((fit[:, 0] >= min_ncc) & (fit[:, 1] <= max_residual) & (fit[:, 2] >= min_valid)
+                  & (fit[:, 3] <= max_behind))
+            if not ok.any():
+                break
             c = backproject(fit[ok, 4], fit[ok, 5], fit[ok, 6], cam, apply_distortion)
-            have = np.vstack([known] + took_c) if took_c else known
-            take = new_berries(c, have, merge_m)
-            took_c.append(c[take])
-            took_i.append(todo[ok][take])
-            fits.append(fit[ok][take])
-        todo = todo[~ok]
-        if not todo.size or not ok.any():
-            break
-    if not took_c:
-        return IrDomes(empty.centres_m, empty.uv, empty.response, empty.ncc, int(xs.size))
-    idx, fit, centres = np.concatenate(took_i), np.vstack(fits), np.vstack(took_c)
-    order = np.argsort(-resp[idx], kind="stable")
-    return IrDomes(centres[order], fit[order, 4:6].copy(), resp[idx][order].astype(np.float64),
-                   fit[order, 0].copy(), int(xs.size))
+            take = new_berries(c, np.vstack(have), merge_radii * radius_m)
+            c = c[take]
+            have.append(c)
+            explain(c, R_s)
+            out_c.append(c)
+            out_uv.append(fit[ok][take, 4:6])
+            out_resp.append(resp[todo[ok][take]].astype(np.float64))
+            out_ncc.append(fit[ok][take, 0])
+            out_r.append(np.full(len(c), R_s))
+            todo = todo[~ok]
+    if not out_c:
+        return IrDomes(empty.centres_m, empty.uv, empty.response, empty.ncc, empty.radius_m, n_cand)
+    return IrDomes(np.vstack(out_c), np.vstack(out_uv), np.concatenate(out_resp), np.concatenate(out_ncc),
+                   np.concatenate(out_r), n_cand)
 
 
 def new_berries(centres_m: np.ndarray, have_m: np.ndarray, min_distance_m: float) -> np.ndarray:

@@ -254,8 +254,11 @@ class PeakParams(StageParams):
     ir_search_radii: float = param(0.6, "IR domes: the dome's centre is searched this many radii around the contrast "
                                         "peak (on a partly hidden berry the peak sits on the visible part)",
                                    lo=0.0, hi=2.0)
-    ir_min_radius_px: float = param(4.5, "IR domes: looked for only where the expected berry radius is at least this "
-                                         "many px", lo=0.0, hi=100.0, unit="px")
+    ir_min_radius_px: float = param(4.0, "IR domes: looked for only where the dome's radius is at least this many px",
+                                    lo=0.0, hi=100.0, unit="px")
+    ir_small_radius: float = param(0.7, "IR domes: after the domes of the prior radius, domes of this fraction of it "
+                                        "(small berries, and the visible part of half-hidden ones); 0 = none",
+                                   lo=0.0, hi=1.0)
     merge_radii: float = param(1.0, "candidates whose sphere centres are closer than this many prior radii are one "
                                     "berry", lo=0.0, hi=5.0)
     max_peaks: int = param(2000, "keep at most this many peaks (the most persistent) after the edge filter, which "

@@ -35,6 +35,8 @@ calibration is handled by scaling the colour intrinsics (:meth:`CameraModel.scal
 
 from __future__ import annotations
 
+import functools
+
 import threading
 
 import numpy as np
@@ -78,6 +80,13 @@ def _model_code(cam: CameraModel, apply_distortion: bool) -> tuple[int, np.ndarr
 
 
 def _radial_limit(code: int, d: np.ndarray) -> float:
+    """Largest undistorted normalised radius^2 where the model is still one-to-one (a scan of
+    40,000 radii: cached per model and coefficients)."""
+    return _radial_limit_of(int(code), tuple(float(x) for x in np.asarray(d, dtype=np.float64).ravel()))
+
+
+@functools.lru_cache(maxsize=64)
+def _radial_limit_of(code: int, coeffs: tuple) -> float:
     """Largest undistorted normalised radius^2 where the model is still one-to-one.
 
     Polynomial distortion models fold back beyond some radius (a point far outside the
@@ -88,6 +97,7 @@ def _radial_limit(code: int, d: np.ndarray) -> float:
     """
     if code == _MODEL_NONE:
         return np.inf
+    d = np.asarray(coeffs)
     r = np.linspace(0.0, 20.0, 40001)
     r2 = r * r
     if code == _MODEL_RADTAN:
