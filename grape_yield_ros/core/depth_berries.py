@@ -190,7 +190,7 @@ class DepthBerryDetector:
         centre no kept peak explains). Convexity needs the calibration (the focal length
         turns the berry radius into pixels); without one only persistence peaks are found.
         ``ir``: the frame's active-IR image (same pixels), if any: with ``peaks.ir_domes`` the
-        shaded domes of :mod:`.ir_domes` whose centre no convexity berry explains are added.
+        shaded domes of :mod:`.ir_domes` whose centre no berry found so far explains are added.
         """
         calib = calibration or self.calibration
         depth_m = np.asarray(depth_m, dtype=np.float32)
