@@ -93,9 +93,11 @@ def _nan_blur(vw: np.ndarray, sigma: float) -> np.ndarray:
 @njit(cache=True, nogil=True)
 def _prepare(depth, ir, rx, ry, pinhole, fx, fy, cx, cy, radius_m, vw, d, r_px):
     """One pass: vw = (IR * range^2, 1) on valid pixels (0 elsewhere), d = depth (NaN where not
-    valid), r_px = expected radius in px of a berry of radius_m (0 where not valid)."""
+    valid), r_px = expected radius in px of a berry of radius_m (0 where not valid); returns the
+    largest r_px (0: no valid pixel)."""
     H, W = depth.shape
     f = 0.5 * (fx + fy)
+    rmax = 0.0
     for y in range(H):
         for x in range(W):
             z = depth[y, x]
@@ -113,7 +115,10 @@ def _prepare(depth, ir, rx, ry, pinhole, fx, fy, cx, cy, radius_m, vw, d, r_px):
             vw[y, x, 0] = amp * z * z * (1.0 + nx * nx + ny * ny)
             vw[y, x, 1] = 1.0
             d[y, x] = z
-            r_px[y, x] = radius_m * f / z
+            r = radius_m * f / z
+            r_px[y, x] = r
+            rmax = max(rmax, r)
+    return rmax
 
 
 @njit(cache=True, nogil=True)
@@ -184,22 +189,30 @@ def _bands(min_radius_px: float, max_radius_px: float) -> np.ndarray:
     return np.c_[rl / hb, rl * hb, rl][keep]
 
 
+def _blurs(vw: np.ndarray, rl: float, box) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """(y0, x0, centre, surround) blurs of ``vw`` at radius rl over ``box`` (y0, y1, x0, x1) and
+    the blurs' reach around it."""
+    H, W = vw.shape[:2]
+    m = int(np.ceil(3 * SURROUND_SIGMA * rl))
+    y0, y1, x0, x1 = max(box[0] - m, 0), min(box[1] + m + 1, H), max(box[2] - m, 0), min(box[3] + m + 1, W)
+    crop = np.ascontiguousarray(vw[y0:y1, x0:x1])
+    return y0, x0, _nan_blur(crop, max(0.8, CENTRE_SIGMA * rl)), _nan_blur(crop, SURROUND_SIGMA * rl)
+
+
 def dome_candidates(vw: np.ndarray, r_px: np.ndarray, bands: np.ndarray, boxes: np.ndarray, counts: np.ndarray,
-                    min_response: float, min_radius_px: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                    min_response: float, min_radius_px: float, blurred: dict | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Centre-surround maxima of ``vw[..., 0]`` (weights ``vw[..., 1]``) at the radius band of each
-    pixel -> (x, y, response)."""
+    pixel -> (x, y, response). ``blurred``: radius -> :func:`_blurs` already made (covering the
+    band's box), else they are made here, over the band's bounding box only."""
     H, W = r_px.shape
     resp = np.full((H, W), -1.0, np.float32)
-    half = np.zeros((H, W), np.int64)
-    for (lo, hi, rl), (by0, by1, bx0, bx1), n in zip(bands, boxes, counts):
+    half = np.zeros((H, W), np.int32)
+    for (lo, hi, rl), box, n in zip(bands, boxes, counts):
         if n < 10:
             continue
-        # only the band's bounding box (and the blurs' reach around it) is filtered
-        m = int(np.ceil(3 * SURROUND_SIGMA * rl))
-        y0, y1, x0, x1 = max(by0 - m, 0), min(by1 + m + 1, H), max(bx0 - m, 0), min(bx1 + m + 1, W)
-        crop = np.ascontiguousarray(vw[y0:y1, x0:x1])
-        _band_response(_nan_blur(crop, max(0.8, CENTRE_SIGMA * rl)), _nan_blur(crop, SURROUND_SIGMA * rl),
-                       r_px, lo, hi, min_radius_px, y0, x0, resp, half, int(round(NMS_RADII * rl)))
+        y0, x0, c, s = (blurred or {}).get(float(rl)) or _blurs(vw, rl, box)
+        _band_response(c, s, r_px, lo, hi, min_radius_px, y0, x0, resp, half, int(round(NMS_RADII * rl)))
     xs, ys = _maxima(resp, half, np.float32(min_response))
     return xs, ys, resp[ys, xs]
 
@@ -357,18 +370,16 @@ def ir_domes(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: fl
     if H * W == 0:
         return empty
     focal = 0.5 * (cam.fx + cam.fy)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        zmin = np.nanmin(np.where(depth_m > 0, depth_m, np.nan)) if np.any(depth_m > 0) else np.nan
-    if not np.isfinite(zmin):
-        return empty
     vw = np.empty((H, W, 2), np.float32)
     d = np.empty((H, W), np.float32)
     r_px = np.empty((H, W), np.float32)
     pinhole = rays is None
     rx = np.zeros((1, 1), np.float32) if pinhole else np.ascontiguousarray(rays[0], dtype=np.float32)
     ry = np.zeros((1, 1), np.float32) if pinhole else np.ascontiguousarray(rays[1], dtype=np.float32)
-    _prepare(depth_m, np.ascontiguousarray(ir), rx, ry, pinhole, float(cam.fx), float(cam.fy), float(cam.cx),
-             float(cam.cy), float(radius_m), vw, d, r_px)
+    rmax = _prepare(depth_m, np.ascontiguousarray(ir), rx, ry, pinhole, float(cam.fx), float(cam.fy),
+                    float(cam.cx), float(cam.cy), float(radius_m), vw, d, r_px)
+    if not rmax > 0:
+        return empty
     a = vw[..., 0]
     known = np.asarray(known_m if known_m is not None else np.zeros((0, 3)), dtype=np.float64).reshape(-1, 3)
     known = known[np.all(np.isfinite(known), axis=1) & (known[:, 2] > 0)]
@@ -381,18 +392,28 @@ def ir_domes(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: fl
 
     explain(known, radius_m)
     have = [known]
-    out_c, out_uv, out_resp, out_ncc, out_r = [], [], [], [], []
-    n_cand = 0
+    # the radius bands of each dome radius, and each band's blurs once over all the radii that use it
+    scales = []
+    union: dict = {}
     for ratio in radius_ratios:
         R_s = float(radius_m * ratio)
         r_s = r_px * np.float32(ratio)
-        bands = _bands(min_radius_px, R_s * focal / zmin)
-        if not len(bands):
-            continue
+        bands = _bands(min_radius_px, rmax * ratio)
         boxes = np.tile(np.array([[H, -1, W, -1]], np.int64), (len(bands), 1))
         counts = _band_boxes(r_s, np.ascontiguousarray(bands[:, 0]), np.ascontiguousarray(bands[:, 1]),
                              float(min_radius_px), boxes)
-        xs, ys, resp = dome_candidates(vw, r_s, bands, boxes, counts, min_response, min_radius_px)
+        scales.append((R_s, r_s, bands, boxes, counts))
+        for (_, _, rl), b, n in zip(bands, boxes, counts):
+            if n >= 10:
+                u = union.setdefault(float(rl), [H, -1, W, -1])
+                u[:] = [min(u[0], b[0]), max(u[1], b[1]), min(u[2], b[2]), max(u[3], b[3])]
+    blurred = {rl: _blurs(vw, rl, box) for rl, box in union.items()}
+    out_c, out_uv, out_resp, out_ncc, out_r = [], [], [], [], []
+    n_cand = 0
+    for R_s, r_s, bands, boxes, counts in scales:
+        if not len(bands):
+            continue
+        xs, ys, resp = dome_candidates(vw, r_s, bands, boxes, counts, min_response, min_radius_px, blurred)
         n_cand += int(xs.size)
         order = np.argsort(-resp, kind="stable")
         xs, ys, resp = xs[order].astype(np.int64), ys[order].astype(np.int64), resp[order]
