@@ -383,17 +383,19 @@ def _smooth_group(w, members, moments, cut, lev, steps, stack):
 _POOL: dict = {}
 
 
-def worker_pool():
-    """One worker thread per process, shared, for the work that overlaps the calling thread's
-    (the depth stage's budget is 2 cores); made anew in a forked child (threads do not survive a fork)."""
+def worker_pool(name: str = "convexity"):
+    """One worker thread per process and name, shared, for the work that overlaps the calling
+    thread's (the depth stage's budget is 2 cores); made anew in a forked child (threads do not
+    survive a fork)."""
     import os
 
-    pid = os.getpid()
-    if pid not in _POOL:
+    key = (os.getpid(), name)
+    if key not in _POOL:
         import concurrent.futures
-        _POOL.clear()
-        _POOL[pid] = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="convexity")
-    return _POOL[pid]
+        for k in [k for k in _POOL if k[0] != key[0]]:
+            del _POOL[k]
+        _POOL[key] = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix=name)
+    return _POOL[key]
 
 
 def curvature_maps(depth_m: np.ndarray, focal_px: float, radius_m: float, *, sigma_radii: float = 0.2,

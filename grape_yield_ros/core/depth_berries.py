@@ -38,7 +38,7 @@ from .autoencoder import PeakAutoencoder
 from .berries import Berries, centres_from_surface_points
 from .convexity import convex_berries, worker_pool
 from .depth_filter import filter_frame, smooth_depth
-from .ir_domes import ir_domes
+from .ir_domes import find_candidates, fit_candidates
 from .params import PipelineParams
 from .peaks import PersistencePeaks, significant_peaks
 from .registration import backproject, project
@@ -237,6 +237,13 @@ class DepthBerryDetector:
         u, v, dep, pers = pk.u, pk.v, pk.depth_m, pk.persistence_mm
         source = np.full(n, "persistence", dtype="<U11")
         edge_d = dist.astype(np.float32)
+        domes = None
+        if use_cvx and ir is not None and pp.ir_domes:
+            # the IR domes' candidates need no other berry: found on their own thread meanwhile
+            domes = worker_pool("ir_domes").submit(
+                find_candidates, depth_m, ir, cam, R, min_response=pp.ir_min_response,
+                min_radius_px=pp.ir_min_radius_px, rays=self._rays(cam),
+                radius_ratios=(1.0, pp.ir_small_radius) if pp.ir_small_radius > 0 else (1.0,))
         if use_cvx:
             cb = convex_berries(depth_m, cam.fx, cam.fy, cam.cx, cam.cy, R, sigma_radii=pp.convex_sigma_radii,
                                 jump_radii=pp.convex_jump_radii, jump_slope=pp.convex_jump_slope,
@@ -283,15 +290,13 @@ class DepthBerryDetector:
             pts, uv = np.concatenate([pts, apex]), np.concatenate([uv, cuv])
             source = np.concatenate([source, np.full(m, "convexity", dtype="<U11")])
             t_ir = time.perf_counter()
-            if ir is not None and pp.ir_domes:
+            if domes is not None:
                 have = centres_from_surface_points(pts[reason == "kept"], R)
-                dm = ir_domes(depth_m, ir, cam, R, min_response=pp.ir_min_response, min_ncc=pp.ir_min_ncc,
-                              max_residual=pp.ir_max_residual, min_valid=pp.ir_min_valid,
-                              max_behind=pp.ir_max_behind, search_radii=pp.ir_search_radii,
-                              min_radius_px=pp.ir_min_radius_px, rays=self._rays(cam),
-                              radius_ratios=(1.0, pp.ir_small_radius) if pp.ir_small_radius > 0 else (1.0,),
-                              apply_distortion=self.params.registration.apply_distortion, known_m=have,
-                              merge_radii=pp.merge_radii)
+                dm = fit_candidates(domes.result(), cam, min_ncc=pp.ir_min_ncc, max_residual=pp.ir_max_residual,
+                                    min_valid=pp.ir_min_valid, max_behind=pp.ir_max_behind,
+                                    search_radii=pp.ir_search_radii,
+                                    apply_distortion=self.params.registration.apply_distortion, known_m=have,
+                                    merge_radii=pp.merge_radii)
                 k = len(dm)
                 if k:
                     icen = dm.centres_m

@@ -347,29 +347,32 @@ def _fit_domes(a, d, claim, xs, ys, rs, R, search, occ_tol, behind, min_own, min
         out[i, 6] = np.median(buf[:m])
 
 
-def ir_domes(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: float, *,
-             radius_ratios: tuple = (1.0, 0.7), min_response: float = 0.18, min_ncc: float = 0.6,
-             max_residual: float = 0.22, min_valid: float = 0.85, max_behind: float = 0.3,
-             search_radii: float = 0.6, min_radius_px: float = 4.0, rays: np.ndarray | None = None,
-             apply_distortion: bool = True, known_m: np.ndarray | None = None,
-             merge_radii: float = 1.0) -> IrDomes:
-    """The berry domes of one frame that no known berry explains: ``depth_m`` (H, W) float32
-    metres, NaN = invalid (already filtered); ``ir`` (H, W) the active-IR image of the same
-    pixels (any scale); ``radius_m``: the prior berry radius; domes of ``radius_ratios`` x that
-    are looked for, in that order; ``rays``: (2, H, W) undistorted normalised rays, or None
-    (pinhole); ``known_m`` (K, 3): centres of the berries found otherwise (depth optical frame,
-    of the prior radius): a dome within ``merge_radii`` prior radii of one (or of a dome found
-    before it) is the same berry, and their disks' pixels are occluders to the domes behind
-    them. See the module docstring."""
+@dataclass
+class DomeCandidates:
+    """The candidates of one frame, before any fit (:func:`find_candidates`): the prepared maps
+    and, per dome radius ``R_s`` (m), the candidates' pixels ``xs, ys``, their contrast ``resp``
+    (strongest first) and their radius in px ``rs``."""
+
+    a: np.ndarray
+    d: np.ndarray
+    scales: list
+    radius_m: float
+
+    @property
+    def count(self) -> int:
+        return int(sum(len(xs) for _, xs, _, _, _ in self.scales))
+
+
+def find_candidates(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: float, *,
+                    radius_ratios: tuple = (1.0, 0.7), min_response: float = 0.18, min_radius_px: float = 4.0,
+                    rays: np.ndarray | None = None) -> DomeCandidates:
+    """Steps 1-2 of the module docstring (they need no other berry: callers may run them beside
+    the depth detector). Arguments as for :func:`ir_domes`."""
     depth_m = np.asarray(depth_m, dtype=np.float32)
     ir = np.asarray(ir)
     if ir.shape != depth_m.shape:
         raise ValueError(f"IR image {ir.shape} and depth map {depth_m.shape} must have the same size")
-    empty = IrDomes(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0))
     H, W = depth_m.shape
-    if H * W == 0:
-        return empty
-    focal = 0.5 * (cam.fx + cam.fy)
     vw = np.empty((H, W, 2), np.float32)
     d = np.empty((H, W), np.float32)
     r_px = np.empty((H, W), np.float32)
@@ -377,10 +380,43 @@ def ir_domes(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: fl
     rx = np.zeros((1, 1), np.float32) if pinhole else np.ascontiguousarray(rays[0], dtype=np.float32)
     ry = np.zeros((1, 1), np.float32) if pinhole else np.ascontiguousarray(rays[1], dtype=np.float32)
     rmax = _prepare(depth_m, np.ascontiguousarray(ir), rx, ry, pinhole, float(cam.fx), float(cam.fy),
-                    float(cam.cx), float(cam.cy), float(radius_m), vw, d, r_px)
+                    float(cam.cx), float(cam.cy), float(radius_m), vw, d, r_px) if H * W else 0.0
+    out = DomeCandidates(vw[..., 0], d, [], float(radius_m))
     if not rmax > 0:
-        return empty
-    a = vw[..., 0]
+        return out
+    # the radius bands of each dome radius, and each band's blurs once over all the radii that use it
+    per_ratio = []
+    union: dict = {}
+    for ratio in radius_ratios:
+        r_s = r_px * np.float32(ratio)
+        bands = _bands(min_radius_px, rmax * ratio)
+        boxes = np.tile(np.array([[H, -1, W, -1]], np.int64), (len(bands), 1))
+        counts = _band_boxes(r_s, np.ascontiguousarray(bands[:, 0]), np.ascontiguousarray(bands[:, 1]),
+                             float(min_radius_px), boxes)
+        per_ratio.append((float(radius_m * ratio), r_s, bands, boxes, counts))
+        for (_, _, rl), b, n in zip(bands, boxes, counts):
+            if n >= 10:
+                u = union.setdefault(float(rl), [H, -1, W, -1])
+                u[:] = [min(u[0], b[0]), max(u[1], b[1]), min(u[2], b[2]), max(u[3], b[3])]
+    blurred = {rl: _blurs(vw, rl, box) for rl, box in union.items()}
+    for R_s, r_s, bands, boxes, counts in per_ratio:
+        xs, ys, resp = dome_candidates(vw, r_s, bands, boxes, counts, min_response, min_radius_px, blurred)
+        order = np.argsort(-resp, kind="stable")
+        xs, ys, resp = xs[order].astype(np.int64), ys[order].astype(np.int64), resp[order]
+        out.scales.append((R_s, xs, ys, resp, r_s[ys, xs].astype(np.float64)))
+    return out
+
+
+def fit_candidates(cand: DomeCandidates, cam: CameraModel, *, min_ncc: float = 0.6, max_residual: float = 0.22,
+                   min_valid: float = 0.85, max_behind: float = 0.3, search_radii: float = 0.6,
+                   apply_distortion: bool = True, known_m: np.ndarray | None = None,
+                   merge_radii: float = 1.0) -> IrDomes:
+    """Steps 3-6 of the module docstring on :func:`find_candidates`' output. Arguments as for
+    :func:`ir_domes`."""
+    radius_m = cand.radius_m
+    a, d = cand.a, cand.d
+    H, W = d.shape
+    focal = 0.5 * (cam.fx + cam.fy)
     known = np.asarray(known_m if known_m is not None else np.zeros((0, 3)), dtype=np.float64).reshape(-1, 3)
     known = known[np.all(np.isfinite(known), axis=1) & (known[:, 2] > 0)]
     claim = np.full((H, W), np.inf, np.float32)
@@ -392,32 +428,8 @@ def ir_domes(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: fl
 
     explain(known, radius_m)
     have = [known]
-    # the radius bands of each dome radius, and each band's blurs once over all the radii that use it
-    scales = []
-    union: dict = {}
-    for ratio in radius_ratios:
-        R_s = float(radius_m * ratio)
-        r_s = r_px * np.float32(ratio)
-        bands = _bands(min_radius_px, rmax * ratio)
-        boxes = np.tile(np.array([[H, -1, W, -1]], np.int64), (len(bands), 1))
-        counts = _band_boxes(r_s, np.ascontiguousarray(bands[:, 0]), np.ascontiguousarray(bands[:, 1]),
-                             float(min_radius_px), boxes)
-        scales.append((R_s, r_s, bands, boxes, counts))
-        for (_, _, rl), b, n in zip(bands, boxes, counts):
-            if n >= 10:
-                u = union.setdefault(float(rl), [H, -1, W, -1])
-                u[:] = [min(u[0], b[0]), max(u[1], b[1]), min(u[2], b[2]), max(u[3], b[3])]
-    blurred = {rl: _blurs(vw, rl, box) for rl, box in union.items()}
     out_c, out_uv, out_resp, out_ncc, out_r = [], [], [], [], []
-    n_cand = 0
-    for R_s, r_s, bands, boxes, counts in scales:
-        if not len(bands):
-            continue
-        xs, ys, resp = dome_candidates(vw, r_s, bands, boxes, counts, min_response, min_radius_px, blurred)
-        n_cand += int(xs.size)
-        order = np.argsort(-resp, kind="stable")
-        xs, ys, resp = xs[order].astype(np.int64), ys[order].astype(np.int64), resp[order]
-        rs = r_s[ys, xs].astype(np.float64)
+    for R_s, xs, ys, resp, rs in cand.scales:
         todo = np.arange(xs.size)
         for _ in range(2):
             # the berries known so far explain their pixels; a second pass refits the candidates the
@@ -444,9 +456,30 @@ def ir_domes(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: fl
             out_r.append(np.full(len(c), R_s))
             todo = todo[~ok]
     if not out_c:
-        return IrDomes(empty.centres_m, empty.uv, empty.response, empty.ncc, empty.radius_m, n_cand)
+        return IrDomes(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), cand.count)
     return IrDomes(np.vstack(out_c), np.vstack(out_uv), np.concatenate(out_resp), np.concatenate(out_ncc),
-                   np.concatenate(out_r), n_cand)
+                   np.concatenate(out_r), cand.count)
+
+
+def ir_domes(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: float, *,
+             radius_ratios: tuple = (1.0, 0.7), min_response: float = 0.18, min_ncc: float = 0.6,
+             max_residual: float = 0.22, min_valid: float = 0.85, max_behind: float = 0.3,
+             search_radii: float = 0.6, min_radius_px: float = 4.0, rays: np.ndarray | None = None,
+             apply_distortion: bool = True, known_m: np.ndarray | None = None,
+             merge_radii: float = 1.0) -> IrDomes:
+    """The berry domes of one frame that no known berry explains: ``depth_m`` (H, W) float32
+    metres, NaN = invalid (already filtered); ``ir`` (H, W) the active-IR image of the same
+    pixels (any scale); ``radius_m``: the prior berry radius; domes of ``radius_ratios`` x that
+    are looked for, in that order; ``rays``: (2, H, W) undistorted normalised rays, or None
+    (pinhole); ``known_m`` (K, 3): centres of the berries found otherwise (depth optical frame,
+    of the prior radius): a dome within ``merge_radii`` prior radii of one (or of a dome found
+    before it) is the same berry, and their disks' pixels are occluders to the domes behind
+    them. See the module docstring. :func:`find_candidates` then :func:`fit_candidates`."""
+    cand = find_candidates(depth_m, ir, cam, radius_m, radius_ratios=radius_ratios, min_response=min_response,
+                           min_radius_px=min_radius_px, rays=rays)
+    return fit_candidates(cand, cam, min_ncc=min_ncc, max_residual=max_residual, min_valid=min_valid,
+                          max_behind=max_behind, search_radii=search_radii, apply_distortion=apply_distortion,
+                          known_m=known_m, merge_radii=merge_radii)
 
 
 def new_berries(centres_m: np.ndarray, have_m: np.ndarray, min_distance_m: float) -> np.ndarray:
