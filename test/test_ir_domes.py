@@ -133,6 +133,67 @@ def test_a_speckled_leaf_netting_and_a_cane_are_no_domes():
         assert len(ir_domes(zz, ii, CAM, R)) == 0
 
 
+def test_a_cane_lit_more_steeply_is_a_ridge_not_a_row_of_domes(monkeypatch):
+    # a 5 mm cane whose IR falls off as cos^2 (a narrower highlight than Lambert's): along it the
+    # dome correlates well, but a ridge through the same pixels correlates better
+    from grape_yield_ros.core import ir_domes as M
+
+    cane = [((x, -0.02, 0.55), 0.005, 0.5) for x in np.arange(-0.08, 0.08, 0.001)]
+    found = []
+    for seed in range(3):
+        z, ir = render(cane, leaf_z=0.9, seed=seed)
+        sq = (ir.astype(np.float64) ** 2 / ir.max() * 4).astype(np.uint16)
+        assert len(ir_domes(z, sq, CAM, R)) == 0
+        with monkeypatch.context() as m:
+            m.setattr(M, "MIN_OVER_RIDGE", -np.inf)
+            found.append(len(ir_domes(z, sq, CAM, R)))
+    assert sum(found) >= 2                                   # without the ridge test: domes on it
+
+
+def test_blobs_of_a_leafs_texture_are_not_berries(monkeypatch):
+    # a leaf at berry range whose IR is a texture of 2 px blobs (+-30 %): dome-like blobs by the
+    # hundred, but none with a dark silhouette, a sphere's relief or a step at its edge
+    import cv2
+
+    from grape_yield_ros.core import ir_domes as M
+
+    z, _ = render([], leaf_z=0.55, seed=0)
+    rng = np.random.default_rng(0)
+    tex = cv2.GaussianBlur(rng.normal(0, 1, z.shape).astype(np.float32), (0, 0), 2.0)
+    ir = (2000 + 600 * tex / tex.std()).clip(0, 65535).astype(np.uint16)
+    assert len(ir_domes(z, ir, CAM, R)) <= 10
+    with monkeypatch.context() as m:
+        m.setattr(M, "SPHERE_RIM", np.inf)
+        assert len(ir_domes(z, ir, CAM, R)) > 100
+    # the bunch's berries show it: all still found
+    zb, irb = bunch()
+    assert len(ir_domes(zb, irb, CAM, R)) == 4
+
+
+def test_an_ir_image_of_pure_noise_gives_no_domes_on_real_frames(monkeypatch):
+    # the Azure sample bag's depth with its IR replaced by white noise: chance domes among the
+    # thousands of candidates are refused by their contrast against the IR noise
+    from pathlib import Path
+
+    from grape_yield_ros.bag.reader import FrameReader
+    from grape_yield_ros.core import ir_domes as M
+    from grape_yield_ros.core.depth_filter import filter_frame
+    from grape_yield_ros.core.params import profile_defaults
+
+    bag = Path(__file__).resolve().parents[1] / "bags" / "azure_kinect_field.mcap"
+    p = profile_defaults("azure_kinect")
+    rng = np.random.default_rng(0)
+    n, n_off = 0, 0
+    for f in FrameReader(bag):
+        d, cam = filter_frame(f, p.depth_filter), f.calibration.depth
+        noise = rng.integers(500, 4000, f.ir.shape).astype(np.uint16)
+        n += len(ir_domes(d, noise, cam, R))
+        with monkeypatch.context() as m:
+            m.setattr(M, "MIN_CONTRAST", 0.0)
+            n_off += len(ir_domes(d, noise, cam, R))
+    assert n == 0 and n_off >= 1
+
+
 def test_no_absolute_amplitude_matters():
     z, ir = bunch(seed=7)
     a = ir_domes(z, ir, CAM, R)

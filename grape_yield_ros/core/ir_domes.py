@@ -54,6 +54,14 @@ BAND_RATIO = 2 ** 0.75  #: radius bands: r_l = 3 px * BAND_RATIO^l, each pixel i
 OCCLUDER_RADII = 0.5    #: disk pixels nearer than the candidate's surface by this x R: an occluder
 BEHIND_RADII = 1.5      #: ... farther by this x R: background seen past the berry
 MIN_OWN = 0.3           #: the dome's own pixels must be at least this fraction of its disk
+MIN_CONTRAST = 2.0      #: the fitted dome's standard deviation over its own pixels / the IR noise
+MIN_OVER_RIDGE = 0.0    #: the dome's correlation must beat the best ridge's (a cane, a stem) by this
+#: a dome must show a berry in at least one way: a dark silhouette (the line a = c + k t fitted to
+#: its own pixels has c / (c + k) <= SPHERE_RIM; berries are translucent, so not 0), a sphere's
+#: depth relief inside it (>= SPHERE_RELIEF of it, :func:`_sphere_depth`), or a depth step at its
+#: edge (>= SPHERE_STEP prior radii, :func:`_ring_step`). A bright blob of a leaf's texture shows
+#: none: the leaf is around it, bright and at its depth
+SPHERE_RIM, SPHERE_RELIEF, SPHERE_STEP = 0.3, 0.4, 0.6
 CLAIM_SHRINK = 0.9      #: a known berry explains the pixels within this x its radius of its centre ...
 CLAIM_RADII = 0.5       #: ... for a candidate whose surface is farther than its centre - this x R
 
@@ -73,6 +81,7 @@ class IrDomes:
     response: np.ndarray
     ncc: np.ndarray
     radius_m: np.ndarray
+    snr: np.ndarray
     candidates: int = 0
 
     def __len__(self) -> int:
@@ -234,7 +243,8 @@ def _claim(claim, us, vs, zs, rs, shrink):
 @njit(cache=True, nogil=True)
 def _dome_at(a, d, claim, uc, vc, r, z, R, occ_tol, behind, min_own, claim_tol, res):
     """The dome of radius r px centred on pixel (uc, vc) against the candidate's surface depth z:
-    res[:4] = ncc (-2: too few own pixels), residual / peak, valid fraction, behind fraction."""
+    res[:5] = ncc (-2: too few own pixels), residual / peak, valid fraction, behind fraction, the
+    fitted dome's standard deviation over the own pixels (its contrast, in units of a)."""
     H, W = a.shape
     rw = int(np.ceil(r))
     n_disk = 0
@@ -283,14 +293,131 @@ def _dome_at(a, d, claim, uc, vc, r, z, R, occ_tol, behind, min_own, claim_tol, 
     res[1] = np.sqrt(max(saa - 2 * k * sat + k * k * stt, 0.0) / n) / max(k, 1e-12)
     res[2] = n_valid / n_disk
     res[3] = n_far / n_disk
+    res[4] = k * np.sqrt(vt / n)
+    # the line a = c + k1 t: a dome lit from the camera is dark at its silhouette (c ~ 0); a bright
+    # blob on a leaf sits on the leaf's own brightness (c ~ the leaf)
+    k1 = (sat - sa * st / n) / vt
+    c = (sa - k1 * st) / n
+    res[5] = c / (c + k1) if c + k1 > 0 else 1.0
+
+
+@njit(cache=True, nogil=True)
+def _ridge_ncc(a, d, claim, uc, vc, r, z, R, occ_tol, behind, claim_tol):
+    """The best correlation, over 8 orientations, of the own pixels of the dome at (uc, vc) with a
+    ridge through it, sqrt(1 - (distance from the ridge's axis / r)^2): what a cane or a stem,
+    a cylinder lit from the camera, shows."""
+    H, W = a.shape
+    rw = int(np.ceil(r))
+    best = -2.0
+    for o in range(8):
+        th = np.pi * o / 8.0
+        cx, cy = np.cos(th), np.sin(th)
+        n = 0
+        sa = 0.0
+        st = 0.0
+        saa = 0.0
+        stt = 0.0
+        sat = 0.0
+        for yy in range(max(vc - rw, 0), min(vc + rw + 1, H)):
+            for xx in range(max(uc - rw, 0), min(uc + rw + 1, W)):
+                dx, dy = xx - uc, yy - vc
+                if dx * dx + dy * dy > r * r:
+                    continue
+                dz = d[yy, xx]
+                av = a[yy, xx]
+                if not (dz == dz) or av <= 0:
+                    continue
+                if dz < z - occ_tol * R or claim[yy, xx] < z + claim_tol * R or dz > z + behind * R:
+                    continue
+                p = (dx * cy - dy * cx) / r
+                t = np.sqrt(max(1.0 - p * p, 0.0))
+                n += 1
+                sa += av
+                st += t
+                saa += av * av
+                stt += t * t
+                sat += av * t
+        if n < 6:
+            continue
+        va = saa - sa * sa / n
+        vt = stt - st * st / n
+        if va <= 0 or vt <= 0:
+            continue
+        best = max(best, (sat - sa * st / n) / np.sqrt(va * vt))
+    return best
+
+
+@njit(cache=True, nogil=True)
+def _sphere_depth(a, d, claim, uc, vc, r, z, R, occ_tol, behind, claim_tol):
+    """How much of a sphere's depth relief the own pixels of the dome at (uc, vc) show: the
+    coefficient of h = R (1 - sqrt(1 - rho^2)) in the least-squares fit depth ~ c + p x + q y + beta h
+    (1 on a sphere of radius R, 0 on any plane, a leaf whatever its texture); NaN: too few pixels."""
+    H, W = a.shape
+    rw = int(np.ceil(r))
+    M = np.zeros((4, 4))
+    b = np.zeros(4)
+    v = np.zeros(4)
+    n = 0
+    for yy in range(max(vc - rw, 0), min(vc + rw + 1, H)):
+        for xx in range(max(uc - rw, 0), min(uc + rw + 1, W)):
+            dx, dy = (xx - uc) / r, (yy - vc) / r
+            rho2 = dx * dx + dy * dy
+            if rho2 > 1.0:
+                continue
+            dz = d[yy, xx]
+            if not (dz == dz) or a[yy, xx] <= 0:
+                continue
+            if dz < z - occ_tol * R or claim[yy, xx] < z + claim_tol * R or dz > z + behind * R:
+                continue
+            v[0] = 1.0
+            v[1] = dx
+            v[2] = dy
+            v[3] = R * (1.0 - np.sqrt(1.0 - rho2))
+            for i in range(4):
+                b[i] += v[i] * dz
+                for j in range(4):
+                    M[i, j] += v[i] * v[j]
+            n += 1
+    if n < 8:
+        return np.nan
+    for i in range(4):
+        M[i, i] += 1e-12
+    return np.linalg.solve(M, b)[3]
+
+
+@njit(cache=True, nogil=True)
+def _ring_step(d, uc, vc, r, zc, R):
+    """The depth just outside the dome's disk (1 < rho <= 1.3), over the prior radius, from its
+    apex zc - R: the median over the ring's valid pixels not in front of the apex. A berry's
+    silhouette is a step of about R (to its neighbours' rims, or to what lies behind it); a bright
+    blob on a leaf has the leaf around it, at its own depth (about 0). NaN: no such pixel."""
+    H, W = d.shape
+    rw = int(np.ceil(1.3 * r))
+    buf = np.empty((2 * rw + 1) ** 2)
+    apex = zc - R
+    m = 0
+    for yy in range(max(vc - rw, 0), min(vc + rw + 1, H)):
+        for xx in range(max(uc - rw, 0), min(uc + rw + 1, W)):
+            rho2 = ((xx - uc) ** 2 + (yy - vc) ** 2) / (r * r)
+            if rho2 <= 1.0 or rho2 > 1.69:
+                continue
+            dz = d[yy, xx]
+            if not (dz == dz) or dz < apex - 0.5 * R:
+                continue
+            buf[m] = (dz - apex) / R
+            m += 1
+    if m < 4:
+        return np.nan
+    return np.median(buf[:m])
 
 
 @njit(cache=True, nogil=True)
 def _fit_domes(a, d, claim, xs, ys, rs, R, search, occ_tol, behind, min_own, min_valid, claim_tol, out):
     """Per candidate, the best dome over centre offsets up to search * r (a 2 px grid, then the
-    8 neighbours of its best): out[i] = ncc, residual, valid, behind, uc, vc, zc (ncc = -2: no fit)."""
+    8 neighbours of its best): out[i] = ncc, residual, valid, behind, uc, vc, zc, contrast
+    (ncc = -2: no fit)."""
     H, W = a.shape
-    cur = np.empty(4)
+    cur = np.empty(6)
     zb = np.empty(9)
     for i in range(xs.size):
         out[i, 0] = -2.0
@@ -325,13 +452,17 @@ def _fit_domes(a, d, claim, xs, ys, rs, R, search, occ_tol, behind, min_own, min
                         continue
                     _dome_at(a, d, claim, uc, vc, r, z, R, occ_tol, behind, min_own, claim_tol, cur)
                     if cur[0] > out[i, 0]:
-                        out[i, :4] = cur
+                        out[i, :4] = cur[:4]
+                        out[i, 7] = cur[4]
+                        out[i, 10] = cur[5]
                         out[i, 4] = uc
                         out[i, 5] = vc
                         bu, bv = uc, vc
         if out[i, 0] <= -2.0:
             continue
         uc, vc = int(out[i, 4]), int(out[i, 5])
+        out[i, 8] = _ridge_ncc(a, d, claim, uc, vc, r, z, R, occ_tol, behind, claim_tol)
+        out[i, 9] = _sphere_depth(a, d, claim, uc, vc, r, z, R, occ_tol, behind, claim_tol)
         buf = np.empty((2 * rw + 1) ** 2)
         m = 0
         for yy in range(max(vc - rw, 0), min(vc + rw + 1, H)):
@@ -345,6 +476,7 @@ def _fit_domes(a, d, claim, xs, ys, rs, R, search, occ_tol, behind, min_own, min
                 buf[m] = dz + R * np.sqrt(1.0 - rho2)
                 m += 1
         out[i, 6] = np.median(buf[:m])
+        out[i, 11] = _ring_step(d, uc, vc, r, out[i, 6], R)
 
 
 @dataclass
@@ -355,12 +487,32 @@ class DomeCandidates:
 
     a: np.ndarray
     d: np.ndarray
+    noise: np.ndarray
     scales: list
     radius_m: float
 
     @property
     def count(self) -> int:
         return int(sum(len(xs) for _, xs, _, _, _ in self.scales))
+
+
+def _frame_noise(img: np.ndarray) -> float:
+    """Robust white-noise std of an image (NaN = invalid): Immerkaer's operator (zero on any
+    quadric; std 6 s on white noise of std s) over the pixels whose 3x3 is all valid, its lower
+    quartile magnitude / (0.3186 x 6). 0 where fewer than 9 such pixels."""
+    ok = np.isfinite(img)
+    k = np.array([1.0, -2.0, 1.0], np.float32)
+    r = np.abs(cv2.sepFilter2D(np.where(ok, img, 0).astype(np.float32), -1, k, k, borderType=cv2.BORDER_CONSTANT))
+    full = cv2.erode(ok.view(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                     borderValue=0).view(bool)
+    v = r[full]
+    return float(np.percentile(v, 25) / (0.31864 * 6.0)) if v.size >= 9 else 0.0
+
+
+def _some_sphere_evidence(fit: np.ndarray) -> np.ndarray:
+    """Rows of :func:`_fit_domes`' output that show a berry in at least one way (``SPHERE_*``)."""
+    with np.errstate(invalid="ignore"):
+        return (fit[:, 10] <= SPHERE_RIM) | (fit[:, 9] >= SPHERE_RELIEF) | (fit[:, 11] >= SPHERE_STEP)
 
 
 def find_candidates(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: float, *,
@@ -381,9 +533,13 @@ def find_candidates(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radiu
     ry = np.zeros((1, 1), np.float32) if pinhole else np.ascontiguousarray(rays[1], dtype=np.float32)
     rmax = _prepare(depth_m, np.ascontiguousarray(ir), rx, ry, pinhole, float(cam.fx), float(cam.fy),
                     float(cam.cx), float(cam.cy), float(radius_m), vw, d, r_px) if H * W else 0.0
-    out = DomeCandidates(vw[..., 0], d, [], float(radius_m))
+    out = DomeCandidates(vw[..., 0], d, np.zeros((H, W), np.float32), [], float(radius_m))
     if not rmax > 0:
         return out
+    # the IR noise, for the domes' contrast test: one figure for the frame (a bunch's shading, which
+    # the local estimates take for noise, covers little of it), turned into a's units per pixel
+    out.noise = _frame_noise(np.where(vw[..., 1] > 0, np.asarray(ir, np.float32), np.float32(np.nan))) \
+        * np.where(vw[..., 1] > 0, vw[..., 0] / np.maximum(np.asarray(ir, np.float32), 1e-6), 0).astype(np.float32)
     # the radius bands of each dome radius, and each band's blurs once over all the radii that use it
     per_ratio = []
     union: dict = {}
@@ -428,7 +584,7 @@ def fit_candidates(cand: DomeCandidates, cam: CameraModel, *, min_ncc: float = 0
 
     explain(known, radius_m)
     have = [known]
-    out_c, out_uv, out_resp, out_ncc, out_r = [], [], [], [], []
+    out_c, out_uv, out_resp, out_ncc, out_r, out_snr, out_ridge, out_relief, out_rim, out_step = ([] for _ in range(10))
     for R_s, xs, ys, resp, rs in cand.scales:
         todo = np.arange(xs.size)
         for _ in range(2):
@@ -437,11 +593,15 @@ def fit_candidates(cand: DomeCandidates, cam: CameraModel, *, min_ncc: float = 0
             # two found ones)
             if not todo.size:
                 break
-            fit = np.empty((todo.size, 7))
+            fit = np.zeros((todo.size, 12))
             _fit_domes(a, d, claim, xs[todo], ys[todo], rs[todo], R_s, float(search_radii),
                        OCCLUDER_RADII, BEHIND_RADII, MIN_OWN, float(min_valid), CLAIM_RADII, fit)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                snr = fit[:, 7] / cand.noise[np.clip(fit[:, 5], 0, H - 1).astype(np.int64),
+                                             np.clip(fit[:, 4], 0, W - 1).astype(np.int64)]
             ok = ((fit[:, 0] >= min_ncc) & (fit[:, 1] <= max_residual) & (fit[:, 2] >= min_valid)
-                  & (fit[:, 3] <= max_behind))
+                  & (fit[:, 3] <= max_behind) & ~(snr < MIN_CONTRAST)
+                  & (fit[:, 0] - fit[:, 8] >= MIN_OVER_RIDGE) & _some_sphere_evidence(fit))
             if not ok.any():
                 break
             c = backproject(fit[ok, 4], fit[ok, 5], fit[ok, 6], cam, apply_distortion)
@@ -453,12 +613,23 @@ def fit_candidates(cand: DomeCandidates, cam: CameraModel, *, min_ncc: float = 0
             out_uv.append(fit[ok][take, 4:6])
             out_resp.append(resp[todo[ok][take]].astype(np.float64))
             out_ncc.append(fit[ok][take, 0])
+            out_snr.append(snr[ok][take])
+            out_ridge.append(fit[ok][take, 8])
+            out_relief.append(fit[ok][take, 9])
+            out_rim.append(fit[ok][take, 10])
+            out_step.append(fit[ok][take, 11])
             out_r.append(np.full(len(c), R_s))
             todo = todo[~ok]
     if not out_c:
-        return IrDomes(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), cand.count)
-    return IrDomes(np.vstack(out_c), np.vstack(out_uv), np.concatenate(out_resp), np.concatenate(out_ncc),
-                   np.concatenate(out_r), cand.count)
+        return IrDomes(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0),
+                       cand.count)
+    dm = IrDomes(np.vstack(out_c), np.vstack(out_uv), np.concatenate(out_resp), np.concatenate(out_ncc),
+                 np.concatenate(out_r), np.concatenate(out_snr), cand.count)
+    dm.ridge = np.concatenate(out_ridge)
+    dm.relief = np.concatenate(out_relief)
+    dm.rim = np.concatenate(out_rim)
+    dm.step = np.concatenate(out_step)
+    return dm
 
 
 def ir_domes(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: float, *,
