@@ -25,8 +25,15 @@ The detector:
    pixels, at least ``MIN_OWN`` of the disk) are fitted by ``k sqrt(1 - rho^2)``. Kept when
    the correlation with the dome is at least ``min_ncc``, the fit's RMS residual is at most
    ``max_residual`` of ``k``, at least ``min_valid`` of the disk has depth (a berry is solid;
-   netting and cane edges are not) and at most ``max_behind`` of it is background.
-   Every test is relative: no absolute amplitude, so IR gain and albedo do not matter;
+   netting and cane edges are not) and at most ``max_behind`` of it is background. Three
+   guards for IR that is not a clean Lambert image: the dome's contrast (its std over its own
+   pixels) must be at least ``MIN_CONTRAST`` x the frame's IR noise (chance domes among
+   thousands of candidates in a noisy image); it must correlate better than the best ridge
+   through the same pixels (``MIN_OVER_RIDGE``: a cane or a stem, a cylinder, lit more steeply
+   than Lambert); and it must show a berry in at least one way (``SPHERE_*``: a dark silhouette,
+   a sphere's depth relief inside it, or a depth step at its edge; a bright blob of a leaf's
+   texture has the leaf around it, bright and at its depth). Every test is relative: no
+   absolute amplitude, so IR gain and albedo do not matter;
 4. the centre: on the ray of the fitted centre pixel, at the median over its own pixels
    of ``z + R sqrt(1 - rho^2)``; a dome within ``merge_radii R`` of a known berry or of a
    stronger dome is that berry;
@@ -38,7 +45,7 @@ The detector:
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -68,20 +75,25 @@ CLAIM_RADII = 0.5       #: ... for a candidate whose surface is farther than its
 
 @dataclass
 class IrDomes:
-    """The accepted domes of one frame, in the order found (N of them).
+    """The accepted domes of one frame, in the order found (N of them), and how each was judged.
 
     ``centres_m`` (N, 3) sphere centres in the depth optical frame; ``uv`` (N, 2) their depth
-    pixel; ``response`` (N,) the centre-surround contrast; ``ncc`` (N,) the dome correlation;
-    ``radius_m`` (N,) the dome radius it was found at; ``candidates``: how many candidates
-    were tested.
+    pixel; ``radius_m`` (N,) the dome radius it was found at; ``response`` (N,) the
+    centre-surround contrast; ``ncc`` (N,) the dome correlation; ``ridge`` (N,) the best
+    ridge's; ``snr`` (N,) the dome's contrast over the IR noise; ``rim``, ``relief``, ``step``
+    (N,) its evidence of a berry (``SPHERE_*``); ``candidates``: how many were tested.
     """
 
-    centres_m: np.ndarray
-    uv: np.ndarray
-    response: np.ndarray
-    ncc: np.ndarray
-    radius_m: np.ndarray
-    snr: np.ndarray
+    centres_m: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    radius_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    response: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    ncc: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    ridge: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    snr: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    rim: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    relief: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    step: np.ndarray = field(default_factory=lambda: np.zeros(0))
     candidates: int = 0
 
     def __len__(self) -> int:
@@ -584,7 +596,8 @@ def fit_candidates(cand: DomeCandidates, cam: CameraModel, *, min_ncc: float = 0
 
     explain(known, radius_m)
     have = [known]
-    out_c, out_uv, out_resp, out_ncc, out_r, out_snr, out_ridge, out_relief, out_rim, out_step = ([] for _ in range(10))
+    cols = ("centres_m", "uv", "radius_m", "response", "ncc", "ridge", "snr", "rim", "relief", "step")
+    got: dict = {k: [] for k in cols}
     for R_s, xs, ys, resp, rs in cand.scales:
         todo = np.arange(xs.size)
         for _ in range(2):
@@ -609,27 +622,17 @@ def fit_candidates(cand: DomeCandidates, cam: CameraModel, *, min_ncc: float = 0
             c = c[take]
             have.append(c)
             explain(c, R_s)
-            out_c.append(c)
-            out_uv.append(fit[ok][take, 4:6])
-            out_resp.append(resp[todo[ok][take]].astype(np.float64))
-            out_ncc.append(fit[ok][take, 0])
-            out_snr.append(snr[ok][take])
-            out_ridge.append(fit[ok][take, 8])
-            out_relief.append(fit[ok][take, 9])
-            out_rim.append(fit[ok][take, 10])
-            out_step.append(fit[ok][take, 11])
-            out_r.append(np.full(len(c), R_s))
+            sel = np.flatnonzero(ok)[take]
+            for k, v in (("centres_m", c), ("uv", fit[sel, 4:6]), ("radius_m", np.full(len(c), R_s)),
+                         ("response", resp[todo[sel]].astype(np.float64)), ("ncc", fit[sel, 0]),
+                         ("ridge", fit[sel, 8]), ("snr", snr[sel]), ("rim", fit[sel, 10]), ("relief", fit[sel, 9]),
+                         ("step", fit[sel, 11])):
+                got[k].append(v)
             todo = todo[~ok]
-    if not out_c:
-        return IrDomes(np.zeros((0, 3)), np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros(0), np.zeros(0),
-                       cand.count)
-    dm = IrDomes(np.vstack(out_c), np.vstack(out_uv), np.concatenate(out_resp), np.concatenate(out_ncc),
-                 np.concatenate(out_r), np.concatenate(out_snr), cand.count)
-    dm.ridge = np.concatenate(out_ridge)
-    dm.relief = np.concatenate(out_relief)
-    dm.rim = np.concatenate(out_rim)
-    dm.step = np.concatenate(out_step)
-    return dm
+    if not got["centres_m"]:
+        return IrDomes(candidates=cand.count)
+    return IrDomes(**{k: (np.vstack if k in ("centres_m", "uv") else np.concatenate)(v) for k, v in got.items()},
+                   candidates=cand.count)
 
 
 def ir_domes(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: float, *,
