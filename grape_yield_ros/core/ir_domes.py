@@ -494,8 +494,9 @@ def _fit_domes(a, d, claim, xs, ys, rs, R, search, occ_tol, behind, min_own, min
 @dataclass
 class DomeCandidates:
     """The candidates of one frame, before any fit (:func:`find_candidates`): the prepared maps
-    and, per dome radius ``R_s`` (m), the candidates' pixels ``xs, ys``, their contrast ``resp``
-    (strongest first) and their radius in px ``rs``."""
+    (``a`` = IR * range^2 and ``d`` the depth, NaN where not valid; ``noise`` the IR noise in
+    a's units per pixel) and ``scales``: per dome radius, (``R_s`` m, the candidates' pixels
+    ``xs, ys``, their contrast ``resp``, strongest first, their radius in px ``rs``)."""
 
     a: np.ndarray
     d: np.ndarray
