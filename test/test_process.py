@@ -111,7 +111,7 @@ def test_sample_bag_frames_are_gps_tagged(tmp_path):
 def test_azure_sample_bag_ir_domes_add_berries(tmp_path):
     # the Azure Kinect sample bag through the CLI, with and without the IR domes (ir_domes.py):
     # the domes find berries the depth alone misses, at no cost in precision (precision / recall
-    # 1.000 / 0.922 with, 1.000 / 0.451 without when written)
+    # 0.993 / 0.922 with, 1.000 / 0.451 without when written)
     from pathlib import Path
 
     bag = Path(__file__).resolve().parents[1] / "bags" / "azure_kinect_field.mcap"
