@@ -253,6 +253,16 @@ def _claim(claim, us, vs, zs, rs, shrink):
 
 
 @njit(cache=True, nogil=True)
+def _corr(n, sa, st, saa, stt, sat):
+    """Correlation of a with a template t from their sums over n pixels (-2: undefined)."""
+    va = saa - sa * sa / n
+    vt = stt - st * st / n
+    if n < 2 or va <= 0 or vt <= 0:
+        return -2.0
+    return (sat - sa * st / n) / np.sqrt(va * vt)
+
+
+@njit(cache=True, nogil=True)
 def _dome_at(a, d, claim, uc, vc, r, z, R, occ_tol, behind, min_own, claim_tol, res):
     """The dome of radius r px centred on pixel (uc, vc) against the candidate's surface depth z:
     res[:5] = ncc (-2: too few own pixels), residual / peak, valid fraction, behind fraction, the
@@ -296,12 +306,11 @@ def _dome_at(a, d, claim, uc, vc, r, z, R, occ_tol, behind, min_own, claim_tol, 
     res[0] = -2.0
     if n < 6 or n < min_own * n_disk:
         return
-    va = saa - sa * sa / n
-    vt = stt - st * st / n
-    if va <= 0 or vt <= 0:
+    res[0] = _corr(n, sa, st, saa, stt, sat)
+    if res[0] <= -2.0:
         return
     k = sat / stt
-    res[0] = (sat - sa * st / n) / np.sqrt(va * vt)
+    vt = stt - st * st / n
     res[1] = np.sqrt(max(saa - 2 * k * sat + k * k * stt, 0.0) / n) / max(k, 1e-12)
     res[2] = n_valid / n_disk
     res[3] = n_far / n_disk
@@ -349,13 +358,8 @@ def _ridge_ncc(a, d, claim, uc, vc, r, z, R, occ_tol, behind, claim_tol):
                 saa += av * av
                 stt += t * t
                 sat += av * t
-        if n < 6:
-            continue
-        va = saa - sa * sa / n
-        vt = stt - st * st / n
-        if va <= 0 or vt <= 0:
-            continue
-        best = max(best, (sat - sa * st / n) / np.sqrt(va * vt))
+        if n >= 6:
+            best = max(best, _corr(n, sa, st, saa, stt, sat))
     return best
 
 
