@@ -486,6 +486,22 @@ def curvature_maps(depth_m: np.ndarray, focal_px: float, radius_m: float, *, sig
     return kmin, kmean, p, q, cut, knoise
 
 
+#: the lower quartile of |Immerkaer's operator| on white noise of std 1 (its output is normal, std 6)
+IMMERKAER_Q1 = 0.31864 * 6.0
+
+
+def immerkaer(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """|Immerkaer's operator| (the product of the two 1-D second differences, 3x3; zero on any
+    quadric) of a NaN-invalid float32 image, and where its 3x3 window is all valid."""
+    ok = img == img
+    k = np.array([1.0, -2.0, 1.0], np.float32)
+    r = np.abs(cv2.sepFilter2D(np.where(ok, img, np.float32(0.0)).astype(np.float32), -1, k, k,
+                               borderType=cv2.BORDER_CONSTANT))
+    full = cv2.erode(ok.view(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT,
+                     borderValue=0).view(bool)
+    return r, full
+
+
 def block_noise(depth_m: np.ndarray, block_px: int = 8) -> np.ndarray:
     """(H, W) float32 robust depth noise estimate (m) that occlusion steps and surface shape do
     not inflate: Immerkaer's operator (the product of the two 1-D second differences, 3x3; it
@@ -501,12 +517,7 @@ def block_noise(depth_m: np.ndarray, block_px: int = 8) -> np.ndarray:
         return np.zeros(d.shape, np.float32)
     H, W = d.shape
     b = int(block_px)
-    ok = d == d
-    v = np.where(ok, d, np.float32(0.0))
-    k = np.array([1.0, -2.0, 1.0], np.float32)
-    r = np.abs(cv2.sepFilter2D(v, -1, k, k, borderType=cv2.BORDER_CONSTANT))
-    full = cv2.erode(ok.view(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT,
-                     borderValue=0).view(bool)
+    r, full = immerkaer(d)
     r[~full] = np.inf                        # no value where the 3x3 window is not all valid
     # per-block medians (the image padded to whole blocks)
     nby, nbx = -(-H // b), -(-W // b)
@@ -517,7 +528,7 @@ def block_noise(depth_m: np.ndarray, block_px: int = 8) -> np.ndarray:
     sig = np.full((nby, nbx), np.inf, np.float32)
     good = n >= 8
     q = np.take_along_axis(blocks, np.clip(n // 4, 0, b * b - 1)[..., None], axis=2)[..., 0]
-    sig[good] = q[good] * np.float32(1.0 / (0.31864 * 6.0))
+    sig[good] = q[good] * np.float32(1.0 / IMMERKAER_Q1)
     # median over each block and its 8 neighbours, blocks without enough pixels left out
     nb = np.pad(sig, 1, constant_values=np.inf)
     st = np.sort(np.stack([nb[i:i + nby, j:j + nbx] for i in range(3) for j in range(3)], axis=2), axis=2)

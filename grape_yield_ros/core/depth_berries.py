@@ -180,6 +180,19 @@ class DepthBerryDetector:
             self._ray_cache = {key: hit}
         return hit
 
+    def _sphere_rows(self, centres: np.ndarray, u, v, pers, reason, source: str, calib: Calibration, R: float):
+        """Candidate rows (u, v, depth, persistence, edge distance, edge threshold, reason,
+        points_d, uv_color, source) for berries found as sphere centres (convexity, IR domes):
+        ``u, v`` their depth pixels, ``points_d`` the sphere's point nearest the camera on the
+        centre's ray and the depth its z, ``uv_color`` the centre in colour, no edge distance."""
+        m = len(centres)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            apex = centres - R * (centres / np.linalg.norm(centres, axis=1, keepdims=True))
+        cuv, _ = project(centres @ calib.R.T + calib.T, calib.color, self.params.registration.apply_distortion)
+        return (np.asarray(u).astype(np.int32), np.asarray(v).astype(np.int32), apex[:, 2].astype(np.float32),
+                np.asarray(pers, np.float64), np.full(m, np.nan, np.float32), np.zeros(m), reason, apex, cuv,
+                np.full(m, source, dtype="<U11"))
+
     def detect_depth(self, depth_m: np.ndarray, calibration: Calibration | None = None,
                      ir: np.ndarray | None = None) -> DepthPeaks:
         """Berry candidates of an already filtered depth map (H, W) float32 metres, NaN = invalid.
@@ -273,46 +286,27 @@ class DepthBerryDetector:
                     pc = centres_from_surface_points(pts[ok_p], R)
                     dd = np.linalg.norm(ccen[:, None, :] - pc[None], axis=2)
                     creason[np.nanmin(dd, axis=1) < pp.merge_radii * R] = "dup"
-            with np.errstate(invalid="ignore", divide="ignore"):
-                ray = ccen / np.linalg.norm(ccen, axis=1, keepdims=True)
-            apex = ccen - R * ray
-            cuv, _ = project(ccen @ calib.R.T + calib.T, calib.color, self.params.registration.apply_distortion)
             duv, _ = project(ccen, cam, self.params.registration.apply_distortion)
             H, W = depth_m.shape
-            cu = np.clip(np.nan_to_num(np.rint(duv[:, 0]), nan=0), 0, W - 1).astype(np.int32)
-            cvv = np.clip(np.nan_to_num(np.rint(duv[:, 1]), nan=0), 0, H - 1).astype(np.int32)
-            u, v = np.concatenate([u, cu]), np.concatenate([v, cvv])
-            dep = np.concatenate([dep, apex[:, 2].astype(np.float32)])
-            pers = np.concatenate([pers, cb.cap_mm])
-            edge_d = np.concatenate([edge_d, np.full(m, np.nan, np.float32)])
-            thr = np.concatenate([thr, np.zeros(m)])
-            reason = np.concatenate([reason, creason])
-            pts, uv = np.concatenate([pts, apex]), np.concatenate([uv, cuv])
-            source = np.concatenate([source, np.full(m, "convexity", dtype="<U11")])
+            cu = np.clip(np.nan_to_num(np.rint(duv[:, 0]), nan=0), 0, W - 1)
+            cvv = np.clip(np.nan_to_num(np.rint(duv[:, 1]), nan=0), 0, H - 1)
+            cols = [u, v, dep, pers, edge_d, thr, reason, pts, uv, source]
+            cols = [np.concatenate(c) for c in zip(cols, self._sphere_rows(ccen, cu, cvv, cb.cap_mm, creason,
+                                                                           "convexity", calib, R))]
             t_ir = time.perf_counter()
             if domes is not None:
-                have = centres_from_surface_points(pts[reason == "kept"], R)
+                have = centres_from_surface_points(cols[7][cols[6] == "kept"], R)
                 dm = fit_candidates(domes.result(), cam, min_ncc=pp.ir_min_ncc, max_residual=pp.ir_max_residual,
                                     min_valid=pp.ir_min_valid, max_behind=pp.ir_max_behind,
                                     search_radii=pp.ir_search_radii,
                                     apply_distortion=self.params.registration.apply_distortion, known_m=have,
                                     merge_radii=pp.merge_radii)
                 k = len(dm)
-                if k:
-                    icen = dm.centres_m
-                    with np.errstate(invalid="ignore", divide="ignore"):
-                        iapex = icen - R * icen / np.linalg.norm(icen, axis=1, keepdims=True)
-                    iuv, _ = project(icen @ calib.R.T + calib.T, calib.color, self.params.registration.apply_distortion)
-                    u = np.concatenate([u, dm.uv[:, 0].astype(np.int32)])
-                    v = np.concatenate([v, dm.uv[:, 1].astype(np.int32)])
-                    dep = np.concatenate([dep, iapex[:, 2].astype(np.float32)])
-                    pers = np.concatenate([pers, np.full(k, np.nan)])
-                    edge_d = np.concatenate([edge_d, np.full(k, np.nan, np.float32)])
-                    thr = np.concatenate([thr, np.zeros(k)])
-                    reason = np.concatenate([reason, np.full(k, "kept", dtype="<U8")])
-                    pts, uv = np.concatenate([pts, iapex]), np.concatenate([uv, iuv])
-                    source = np.concatenate([source, np.full(k, "ir_dome", dtype="<U11")])
+                cols = [np.concatenate(c) for c in zip(cols, self._sphere_rows(
+                    dm.centres_m, dm.uv[:, 0], dm.uv[:, 1], np.full(k, np.nan), np.full(k, "kept", dtype="<U8"),
+                    "ir_dome", calib, R))]
             t_ir = time.perf_counter() - t_ir
+            u, v, dep, pers, edge_d, thr, reason, pts, uv, source = cols
         else:
             t_ir = 0.0
         ok = np.flatnonzero(reason == "kept")

@@ -51,6 +51,7 @@ import cv2
 import numpy as np
 from numba import njit
 
+from .convexity import IMMERKAER_Q1, immerkaer
 from .registration import backproject, project
 from .types import CameraModel
 
@@ -514,16 +515,12 @@ class DomeCandidates:
 
 
 def _frame_noise(img: np.ndarray) -> float:
-    """Robust white-noise std of an image (NaN = invalid): Immerkaer's operator (zero on any
-    quadric; std 6 s on white noise of std s) over the pixels whose 3x3 is all valid, its lower
-    quartile magnitude / (0.3186 x 6). 0 where fewer than 9 such pixels."""
-    ok = np.isfinite(img)
-    k = np.array([1.0, -2.0, 1.0], np.float32)
-    r = np.abs(cv2.sepFilter2D(np.where(ok, img, 0).astype(np.float32), -1, k, k, borderType=cv2.BORDER_CONSTANT))
-    full = cv2.erode(ok.view(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT,
-                     borderValue=0).view(bool)
+    """Robust white-noise std of an image (NaN = invalid): the lower quartile of |Immerkaer's
+    operator| over the pixels whose 3x3 is all valid, as :func:`.convexity.block_noise` takes it
+    per block. 0 where fewer than 9 such pixels."""
+    r, full = immerkaer(img)
     v = r[full]
-    return float(np.percentile(v, 25) / (0.31864 * 6.0)) if v.size >= 9 else 0.0
+    return float(np.percentile(v, 25) / IMMERKAER_Q1) if v.size >= 9 else 0.0
 
 
 def _some_sphere_evidence(fit: np.ndarray) -> np.ndarray:
@@ -555,8 +552,9 @@ def find_candidates(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radiu
         return out
     # the IR noise, for the domes' contrast test: one figure for the frame (a bunch's shading, which
     # the local estimates take for noise, covers little of it), turned into a's units per pixel
-    out.noise = _frame_noise(np.where(vw[..., 1] > 0, np.asarray(ir, np.float32), np.float32(np.nan))) \
-        * np.where(vw[..., 1] > 0, vw[..., 0] / np.maximum(np.asarray(ir, np.float32), 1e-6), 0).astype(np.float32)
+    irf, valid = ir.astype(np.float32), vw[..., 1] > 0
+    out.noise = _frame_noise(np.where(valid, irf, np.float32(np.nan))) \
+        * np.where(valid, vw[..., 0] / np.maximum(irf, 1e-6), 0).astype(np.float32)
     # the radius bands of each dome radius, and each band's blurs once over all the radii that use it
     per_ratio = []
     union: dict = {}
