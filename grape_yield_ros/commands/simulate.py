@@ -24,6 +24,14 @@ def add_arguments(p):
     p.add_argument("--compression", choices=("none", "zstd"), default="none", help="MCAP chunk compression")
     p.add_argument("--berries", type=int, nargs=2, metavar=("MIN", "MAX"), default=None,
                    help="berries per bunch (default 40 250)")
+    p.add_argument("--sensor-variant", default="default", metavar="NAME",
+                   help="ToF sensor variant (README table; `--sensor-variant list` lists them): noise law, "
+                        "correlated noise, vendor smoothing, scattering bias, IR scattering, saturation, confidence")
+    p.add_argument("--randomize-sensor", action="store_true",
+                   help="draw every frame's ToF sensor from the documented ranges (overrides --sensor-variant)")
+    p.add_argument("--flat-color", action="store_true",
+                   help="write a flat grey colour image (no shading; the truth's visibility in colour is "
+                        "still computed): fast, for depth-only studies")
 
 
 def run(args) -> int:
@@ -31,6 +39,16 @@ def run(args) -> int:
     from ..sim.config import SimParams
     from ..sim.generate import simulate
 
+    from ..sim.sensor import HELD_OUT, VARIANTS, sensor_variant
+
+    if args.sensor_variant == "list":
+        for name in VARIANTS:
+            s = sensor_variant(name, args.profile)
+            diff = {k: v for k, v in s.to_dict().items() if k != "name" and v != getattr(type(s)(), k)}
+            print(f"{name:28s}{' (held out)' if name in HELD_OUT else '':12s} {diff}")
+        return 0
+    if args.sensor_variant not in VARIANTS:
+        raise ParameterError("sensor_variant", args.sensor_variant, ", ".join(VARIANTS))
     if args.frames < 0:
         raise ParameterError("frames", args.frames, "an integer >= 0")
     if not 1 <= args.jpeg_quality <= 100:
@@ -43,5 +61,7 @@ def run(args) -> int:
         kw.update(berries_min=lo, berries_max=hi)
     simulate(args.profile, args.scene, args.frames, args.seed, args.output, params=SimParams(**kw),
              color_encoding=args.color_encoding, depth_encoding=args.depth_encoding,
-             compression=None if args.compression == "none" else args.compression)
+             compression=None if args.compression == "none" else args.compression,
+             sensor_variant=args.sensor_variant, randomize_sensor=args.randomize_sensor,
+             shade_color=not args.flat_color)
     return 0

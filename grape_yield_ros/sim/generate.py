@@ -28,7 +28,8 @@ import numpy as np
 from ..core.types import Calibration
 from ..errors import ParameterError
 from .config import PROFILES, SCENES, SimParams, make_calibration
-from .render import make_canvas, render_color, render_depth
+from .render import flat_color, make_canvas, render_color, render_depth
+from .sensor import VARIANTS, random_sensor, sensor_variant as sensor_variant_model
 from .scene import Scene, moved
 from . import scenes as S
 
@@ -159,16 +160,23 @@ class _SceneSource:
 
 def simulate(profile: str, scene: str, frames: int, seed: int, out: str | os.PathLike, *,
              params: SimParams = SimParams(), color_encoding: str | None = None, depth_encoding: str | None = None,
-             compression: str | None = None, overwrite: bool = True, truth_path: str | None = None) -> dict:
+             compression: str | None = None, overwrite: bool = True, truth_path: str | None = None,
+             sensor_variant: str = "default", randomize_sensor: bool = False, shade_color: bool = True) -> dict:
     """Write a synthetic bag at ``out`` and its ground truth at ``OUT.truth.json``.
 
     Returns the truth dictionary. ``out`` ending in ``.mcap`` is a bare MCAP file,
-    otherwise a rosbag2 directory.
+    otherwise a rosbag2 directory. ``sensor_variant``: a named ToF sensor of
+    :data:`.sensor.VARIANTS`; ``randomize_sensor``: each frame's sensor drawn from
+    :data:`.sensor.RANDOM_RANGES` instead (the scene and truth are the same either way).
+    ``shade_color=False`` writes a flat grey colour image (the colour camera's ray cast,
+    and so the truth's visibility in colour, is still made): for depth-only studies.
     """
     from ..bag.writer import InputBagWriter
 
     if profile not in PROFILES:
         raise ParameterError("profile", profile, ", ".join(PROFILES))
+    if sensor_variant not in VARIANTS:
+        raise ParameterError("sensor_variant", sensor_variant, ", ".join(VARIANTS))
     if scene not in SCENES:
         raise ParameterError("scene", scene, ", ".join(SCENES))
     if int(frames) < 0:
@@ -192,7 +200,9 @@ def simulate(profile: str, scene: str, frames: int, seed: int, out: str | os.Pat
     heading = trng.uniform(0, 2 * np.pi)
     truth = {"profile": profile, "scene": scene, "seed": int(seed), "frames": [],
              "generator": {"name": "grape_yield_ros.sim", "params": _params_dict(p)},
-             "calibration": cal.to_dict()}
+             "calibration": cal.to_dict(),
+             "sensor_variant": "random" if randomize_sensor else sensor_variant}
+    fixed_sensor = sensor_variant_model(sensor_variant, profile)
     kw = {}
     if profile == "azure_kinect":
         kw["depth_encoding"] = depth_encoding or "16UC1"
@@ -216,13 +226,19 @@ def simulate(profile: str, scene: str, frames: int, seed: int, out: str | os.Pat
                 osc, _ = src.scene(idx, np.random.default_rng([seed, 8, idx])) if scene != "lab" else (None, None)
                 if osc is not None:
                     od = render_depth(osc, cal.depth, p, np.random.default_rng([seed, 9, idx]),
-                                      quantise_depth16=profile == "note10", cv=dcv, min_range_m=min_range)
+                                      quantise_depth16=profile == "note10", cv=dcv, min_range_m=min_range,
+                                      sensor=fixed_sensor)
                     _write_depth(w, profile, t, od)
                     t += int(1e9 / p.azure_rate_hz) if profile == "azure_kinect" else int(1.5e9)
             sc, info = src.scene(idx, srng)
+            sensor = random_sensor(np.random.default_rng([seed, 10, idx]), profile) if randomize_sensor \
+                else fixed_sensor
             dr = render_depth(sc, cal.depth, p, nrng, quantise_depth16=profile == "note10", cv=dcv,
-                              min_range_m=min_range)
-            cr = render_color(sc, cal.color, cal.R, cal.T, p, seed * 1000 + idx, aperture, cv=ccv)
+                              min_range_m=min_range, sensor=sensor)
+            if shade_color:
+                cr = render_color(sc, cal.color, cal.R, cal.T, p, seed * 1000 + idx, aperture, cv=ccv)
+            else:
+                cr = flat_color(sc, cal.color, cal.R, cal.T, cv=ccv)
             jitter = trng.uniform(-1.0, 1.0) * 1e6
             tc = int(t + color_offset + jitter)
             # bag order: whichever stamp comes first
@@ -241,6 +257,8 @@ def simulate(profile: str, scene: str, frames: int, seed: int, out: str | os.Pat
             w.write_imu(t, g + trng.normal(0, 0.02, 3))
             ft = {"frame": k_pair, "stamp_ns": int(t), "color_stamp_ns": int(tc), "calibration": cal.to_dict(),
                   "berries": berry_truth(sc, cal, dr, cr), "info": _info(sc, info)}
+            if not sensor.is_default:
+                ft["sensor"] = sensor.to_dict()
             if scene == "checkerboard":
                 ft["board"] = _board_truth(sc, cal)
             truth["frames"].append(ft)

@@ -36,6 +36,8 @@ from ..core.units import quantise_confidence_depth16
 from . import raycast
 from .config import SimParams
 from .scene import MAT_KINDS, Scene
+from .sensor import (SensorModel, berry_bias, correlated_normal, ir_scatter, map_confidence, multipath_bias,
+                     saturation_amplitude, vendor_smooth)
 from .shade import finish, shade
 
 C_LIGHT = 299792458.0
@@ -183,11 +185,13 @@ class DepthRender:
 
 def render_depth(scene: Scene, cam: CameraModel, p: SimParams, rng: np.random.Generator,
                  quantise_depth16: bool = True, cv: Canvas | None = None,
-                 min_range_m: float | None = None) -> DepthRender:
+                 min_range_m: float | None = None, sensor: SensorModel | None = None) -> DepthRender:
     """Simulate one ToF frame of ``scene`` seen by the depth camera ``cam`` (world frame).
 
     ``min_range_m`` (default ``p.min_range_m``): pixels whose measured range is nearer
-    read no return (sensor saturation / minimum operating range)."""
+    read no return (sensor saturation / minimum operating range). ``sensor``: the sensor
+    variant (:mod:`.sensor`; default: the default sensor, exactly as without it)."""
+    s = sensor or SensorModel()
     ss = p.supersample
     cv = cv or make_canvas(cam, ss)
     cs = cast(scene, cv)
@@ -232,7 +236,10 @@ def render_depth(scene: Scene, cam: CameraModel, p: SimParams, rng: np.random.Ge
         ang_r = np.arcsin(np.clip(rad / dist, 0, 1))
         cosang = np.clip(np.einsum("ij,ij->i", rays[bm], cdir[bi]), -1, 1)
         rho = np.arccos(cosang) / ang_r[bi]
-        bias[bm] = h[bi] * (1.0 - np.exp(-rho ** 2 / (2.0 * w[bi] ** 2)))
+        if s.bias_shape == "gauss" and s.bias_radii is None and s.age == 0:
+            bias[bm] = h[bi] * (1.0 - np.exp(-rho ** 2 / (2.0 * w[bi] ** 2)))
+        else:
+            bias[bm] = berry_bias(rho, h[bi], w[bi], rad[bi], s)
     rng_meas = rng_true + bias
     cosi = np.abs(np.einsum("ijk,ijk->ij", nrm, rays))
     amp = np.where(hit & (rng_true < p.max_range_m), ir * cosi / (rng_true / 0.3) ** 2, 0.0)
@@ -254,13 +261,32 @@ def render_depth(scene: Scene, cam: CameraModel, p: SimParams, rng: np.random.Ge
     # the pixel-centre ray's z component (mean over the sub-samples) converts range to z
     dz = blk(rays[..., 2]) / (ss * ss)
     B = scene.ir_ambient
-    kn = p.noise_ref_mm * 1e-3 * p.amp_ref / np.sqrt(p.amp_ref)
+    noise_ref = p.noise_ref_mm if s.noise_ref_mm is None else s.noise_ref_mm
+    kn = noise_ref * 1e-3 * p.amp_ref / np.sqrt(p.amp_ref)
     Asafe = np.maximum(A, 1e-9)
-    std = kn * np.sqrt(Asafe + B) / Asafe
+    if s.noise_law == "amplitude":
+        std = kn * np.sqrt(Asafe + B) / Asafe
+    else:
+        std = np.full(A.shape, noise_ref * 1e-3) * (np.where(np.isfinite(r_mix), r_mix, 0.3) / 0.3) ** 2
     valid = A >= p.amp_min
+    if not s.is_default:
+        # the sensor variant's effects on the pixel values (the scene is untouched)
+        pix_ids = ids[ss // 2::ss, ss // 2::ss]
+        berry_px = (pix_ids >= 0) & (pix_ids < nb_)
+        if s.multipath_mm > 0 and nb_:
+            rmed = float(np.median([b.radius for b in scene.berries]))
+            zmed = float(np.median(r_mix[berry_px])) if berry_px.any() else 0.3
+            r_mix = r_mix + multipath_bias(r_mix, berry_px, rmed * cam.fx / zmed, rmed, s.multipath_mm * 1e-3)
+        if s.ir_scatter > 0 and nb_:
+            Cb = np.array([b.centre for b in scene.berries])
+            r_px = np.array([b.radius for b in scene.berries]) * cam.fx / np.maximum(Cb[:, 2], 1e-3)
+            A = ir_scatter(A, pix_ids, nb_, r_px, s)
     z_clean = r_mix * dz
     if p.noise:
-        z_noisy = z_clean + rng.standard_normal(A.shape) * std * dz
+        if s.noise_corr_px > 0:
+            z_noisy = z_clean + correlated_normal(rng, A.shape, s.noise_corr_px) * std * dz
+        else:
+            z_noisy = z_clean + rng.standard_normal(A.shape) * std * dz
         # additive amplitude noise (shot noise of signal + sunlight): speckled far returns
         A_obs = A + rng.standard_normal(A.shape) * p.amp_noise * np.sqrt((A + B) / 0.3)
         valid = (A_obs >= p.amp_min) & (A > 0)
@@ -268,13 +294,24 @@ def render_depth(scene: Scene, cam: CameraModel, p: SimParams, rng: np.random.Ge
         z_noisy = z_clean.copy()
         A_obs = A
     valid &= r_mix >= (p.min_range_m if min_range_m is None else min_range_m)
+    sat = saturation_amplitude(s)
+    if np.isfinite(sat):
+        saturated = A_obs > sat
+        A_obs = np.minimum(A_obs, sat)
+        if s.saturation_invalid:
+            valid &= ~saturated
+    if s.smoothing == "vendor":
+        z_noisy, valid = vendor_smooth(z_noisy, valid, std * dz, s)
     conf = (1.0 - np.exp(-np.maximum(A_obs, 0) / (p.conf_amp_half * (1.0 + B / 0.3)))) * np.exp(-spread / p.conf_edge_m)
     conf = np.where(valid, conf, 0.0)
-    if quantise_depth16:
-        conf = quantise_confidence_depth16(conf)
+    if s.is_default:
+        if quantise_depth16:
+            conf = quantise_confidence_depth16(conf)
+    else:
+        conf = np.where(valid, map_confidence(conf, s, quantise_confidence_depth16 if quantise_depth16 else None), 0.0)
     depth = np.where(valid, z_noisy, np.nan).astype(np.float32)
     depth_clean = np.where(valid, z_clean, np.nan).astype(np.float32)
-    irimg = np.clip(A_obs * 3000.0 + (rng.standard_normal(A.shape) * 3.0 if p.noise else 0.0), 0, 65535)
+    irimg = np.clip(A_obs * 3000.0 * s.ir_gain + (rng.standard_normal(A.shape) * 3.0 if p.noise else 0.0), 0, 65535)
     zt = np.where(hit, z, np.inf).astype(np.float32)
     return DepthRender(depth, depth_clean, conf.astype(np.float32), A.astype(np.float32),
                        irimg.astype(np.uint16), ids, zt, cs, (std * dz).astype(np.float32))
@@ -353,3 +390,13 @@ def render_color(scene: Scene, cam: CameraModel, R: np.ndarray, T: np.ndarray, p
     else:
         img, ids = out, cs.ids
     return ColorRender(img, ids, cs)
+
+
+def flat_color(scene: Scene, cam: CameraModel, R: np.ndarray, T: np.ndarray, cv: Canvas | None = None,
+               level: int = 128) -> ColorRender:
+    """The colour camera's ray cast (ids, visibility) with a flat grey image instead of shading."""
+    cv = cv or make_canvas(cam, 1, need_rays=False)
+    cs = cast(scene, cv, R, T)
+    ids = _sample(cv, cs.ids) if cv.map_uv is not None else cs.ids
+    return ColorRender(np.full((cam.height, cam.width, 3), level, np.uint8), ids, cs)
+
