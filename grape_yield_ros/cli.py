@@ -23,6 +23,7 @@ COMMANDS = (
     "bench",
     "params",
     "evaluate",
+    "robustness",
 )
 
 

@@ -45,6 +45,9 @@ class ParameterError(GrapeYieldError, ValueError):
         self.value = value
         self.allowed = allowed
 
+    def __reduce__(self):      # picklable across processes (the robustness and batch workers)
+        return (type(self), (self.name, self.value, self.allowed))
+
 
 class ModelError(GrapeYieldError):
     """A model file (ONNX) is missing, unreadable or has the wrong shape or metadata."""

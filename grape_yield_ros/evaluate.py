@@ -69,6 +69,17 @@ def score_frame(det_uv: np.ndarray, truth_frame: dict, *, min_visible: float = 0
                 depth_gate_radii: float = 2.0) -> FrameScore:
     """Score one frame's detections (colour-image centres, (N, 2) px; optional 3D centres in
     the depth optical frame ``det_xyz`` (N, 3) m, NaN rows unknown) against its truth."""
+    m, counted, n_det = match_frame(det_uv, truth_frame, min_visible=min_visible, match_factor=match_factor,
+                                    det_xyz=det_xyz, depth_gate_radii=depth_gate_radii)
+    tp = sum(1 for j in m.values() if counted[j])
+    return FrameScore(int(truth_frame["frame"]), int(counted.sum()), n_det, tp, n_det - len(m), len(m) - tp)
+
+
+def match_frame(det_uv: np.ndarray, truth_frame: dict, *, min_visible: float = 0.3, match_factor: float = 1.0,
+                det_xyz: np.ndarray | None = None, depth_gate_radii: float = 2.0
+                ) -> tuple[dict[int, int], np.ndarray, int]:
+    """The matching behind :func:`score_frame`: ``({detection (finite rows, in order): truth berry},
+    counted (n_true,) bool, number of finite detections)``."""
     berries = truth_frame["berries"]
     K = np.asarray(truth_frame["calibration"]["color"]["K"], dtype=np.float64).reshape(3, 3)
     f = 0.5 * (K[0, 0] + K[1, 1])
@@ -98,11 +109,7 @@ def score_frame(det_uv: np.ndarray, truth_frame: dict, *, min_visible: float = 0
         key = np.where(np.isfinite(dist), dist / tr[None, :], img)
     else:
         key = None
-    m = _match(det, uv, r_px, gate, key)
-    tp = sum(1 for j in m.values() if counted[j])
-    ignored = len(m) - tp
-    fp = len(det) - len(m)
-    return FrameScore(int(truth_frame["frame"]), int(counted.sum()), len(det), tp, fp, ignored)
+    return _match(det, uv, r_px, gate, key), counted, len(det)
 
 
 def r_squared_fit(x: np.ndarray, y: np.ndarray) -> float:
