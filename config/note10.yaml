@@ -17,6 +17,9 @@
       min_depth_m: 0.0
       ir_zero_confidence: 20.0
       ir_full_confidence: 180.0
+      ir_reference_percentile: 95.0
+      ir_zero_fraction: 0.06
+      ir_full_fraction: 0.53
     peaks:
       min_persistence_mm: 1.0
       noise_ref_depth_m: 0.3
@@ -32,6 +35,10 @@
       convex_min_area_occluded: 0.02
       convex_occluded_fraction: 0.35
       convex_occluder_radii: 0.5
+      convex_min_evidence: 5.0
+      convex_min_evidence_occluded: 2.5
+      convex_evidence_min_ratio: 1.4
+      convex_evidence_behind_radii: 1.0
       convex_max_area: 2.0
       convex_jump_radii: 0.5
       convex_jump_slope: 7.0

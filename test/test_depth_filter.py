@@ -26,15 +26,33 @@ def test_range_limits_and_no_confidence():
     np.testing.assert_array_equal(filter_depth(d, None), d)
 
 
+def test_ir_mapping_relative_to_the_frames_own_level():
+    rng = np.random.default_rng(0)
+    ir = rng.uniform(0, 400, (48, 64)).astype(np.uint16)
+    d = np.full(ir.shape, 0.6, np.float32)
+    d[:, :8] = np.nan                              # no return: not part of the reference
+    c1 = confidence_from_ir(ir, DepthFilterParams(), d)
+    c2 = confidence_from_ir((ir.astype(np.float64) * 7).astype(np.uint16), DepthFilterParams(), d)
+    np.testing.assert_allclose(c1, c2, atol=0.01)    # a gain does not matter
+    ref = np.percentile(ir[:, 8:], 95)
+    keep = filter_depth(d, c1)
+    assert np.all(np.isfinite(keep[:, 8:][ir[:, 8:] >= 0.31 * ref]))
+    assert np.all(np.isnan(keep[:, 8:][ir[:, 8:] <= 0.28 * ref]))
+    assert not confidence_from_ir(np.zeros((4, 4), np.uint16), DepthFilterParams(), None).any()
+
+
 def test_ir_mapping_linear_ramp_and_threshold_at_100_counts():
     ir = np.array([[0, 20, 100, 99, 180, 60000]], np.uint16)
-    c = confidence_from_ir(ir)
+    c = confidence_from_ir(ir, DepthFilterParams(ir_reference_percentile=0.0))
     np.testing.assert_allclose(c[0], [0.0, 0.0, 0.5, 79 / 160, 1.0, 1.0], atol=1e-6)
     d = np.full(ir.shape, 0.5, np.float32)
     out = filter_depth(d, c)
     assert np.isnan(out).tolist() == [[True, True, False, True, False, False]]
     with pytest.raises(ParameterError):
-        confidence_from_ir(ir, DepthFilterParams(ir_zero_confidence=200.0, ir_full_confidence=100.0))
+        confidence_from_ir(ir, DepthFilterParams(ir_reference_percentile=0.0, ir_zero_confidence=200.0,
+                                                 ir_full_confidence=100.0))
+    with pytest.raises(ParameterError):
+        confidence_from_ir(ir, DepthFilterParams(ir_zero_fraction=0.5, ir_full_fraction=0.4))
 
 
 def _calib():

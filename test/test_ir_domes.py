@@ -228,3 +228,28 @@ def test_bad_input_gives_an_empty_or_sane_result(case):
     assert len(dm) == 0
     with pytest.raises(ValueError, match="same size"):
         ir_domes(z, ir[:, :-1] if ir.shape[1] > 1 else np.zeros((2, 2)), CAM, R)
+
+
+@pytest.mark.parametrize("share", [0.0, 0.3, 0.5])
+def test_ir_scattered_inside_the_berries_still_gives_every_fully_visible_dome(share):
+    """Grapes are translucent in the NIR: part of each berry's light leaves it elsewhere on its
+    surface (sim/sensor.py ir_scatter: a share of it spread over half a radius, inside the berry).
+    The dome is flatter and its rim brighter; the twelve fully visible berries are still found."""
+    from grape_yield_ros.sim.sensor import SensorModel, ir_scatter
+
+    cs = [(x, y, 0.55) for x in (-0.021, -0.007, 0.007, 0.021) for y in (-0.014, 0.0, 0.014)]
+    z, ir = render([(c, R, 0.55) for c in cs])
+    vv, uu = np.mgrid[0:H, 0:W]
+    ids = np.full((H, W), -1)
+    r_px = R * F / 0.55
+    for i, c in enumerate(cs):
+        ids[np.hypot(uu - (F * c[0] / c[2] + CX), vv - (F * c[1] / c[2] + CY)) < r_px] = i
+    a = ir_scatter(ir.astype(np.float64), ids, len(cs), np.full(len(cs), r_px),
+                   SensorModel(ir_scatter=share, ir_scatter_radii=0.5))
+    if share:
+        m = ids >= 0
+        assert np.std(a[m]) < np.std(ir[m].astype(np.float64))      # the domes are flatter
+    dm = ir_domes(z, np.clip(a, 0, 65535).astype(np.uint16), CAM, R)
+    assert len(dm) == 12
+    uv = np.array([(F * c[0] / c[2] + CX, F * c[1] / c[2] + CY) for c in cs])
+    assert np.all(np.linalg.norm(dm.uv[:, None] - uv[None], axis=2).min(axis=1) < 0.5 * r_px)

@@ -49,6 +49,11 @@ Algorithm (all sizes follow the expected berry radius in pixels at each pixel's 
    surface nearer than the sphere by ``occluder_radii * R`` (the neighbour or leaf in front;
    a pixel counts only with its 4-neighbours, so netting strings do not). A half-hidden
    berry shows a small convex sliver; a small convex blob on an unoccluded leaf is noise.
+   In a frame whose noise is spatially correlated (:func:`.depth_evidence.correlation_ratio`
+   at least ``evidence_min_ratio``), which the per-pixel noise estimate (independent pixels)
+   understates, a region must also show a sphere's relief over its whole berry by
+   ``min_evidence`` noise stds measured at that scale (``min_evidence_occluded`` where its
+   sphere is hidden as above): :mod:`.depth_evidence`.
 6. Centre of each region: every pixel's surface point pushed one radius along the
    inward surface normal (the centre of the sphere that the pixel's surface patch lies
    on), averaged over the region (weights: the smaller curvature). Regions are taken at
@@ -71,6 +76,8 @@ from dataclasses import dataclass
 import cv2
 import numba
 import numpy as np
+
+from .depth_evidence import correlation_ratio, noise_scales, sphere_evidence
 
 #: smallest level's expected berry radius in px, and the ratio between levels
 _R0_PX = 3.0
@@ -758,7 +765,8 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
                    noise_sigmas: float = 0.5, min_significance: float = 0.8, min_sigma_px: float = 1.4,
                    min_isotropy: float = 0.3, step_sigmas: float = 0.5, jump_sigmas: float = 4.0,
                    min_area_occluded: float = 0.02, occluded_fraction: float = 0.35, occluder_radii: float = 0.5,
-                   min_radius_px: float = 0.0, rays: np.ndarray | None = None,
+                   min_radius_px: float = 0.0, min_evidence: float = 0.0, min_evidence_occluded: float = 0.0,
+                   evidence_behind_radii: float = 1.0, evidence_min_ratio: float = 0.0, rays: np.ndarray | None = None,
                    want_mask: bool = True) -> ConvexBerries:
     """Berry candidates of one depth map from its berry-convex regions (module docstring).
 
@@ -778,6 +786,11 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
                                                     jump_radii=jump_radii, jump_slope=jump_slope,
                                                     min_sigma_px=min_sigma_px, step_sigmas=step_sigmas,
                                                     jump_sigmas=jump_sigmas, min_radius_px=min_radius_px)
+    bands = None
+    if min_evidence > 0 and correlation_ratio(cut) >= evidence_min_ratio:
+        # the noise is spatially correlated: the noise of a berry-sized fit, measured (depth_evidence)
+        bands = noise_scales(cut, radius_m, f, occluder_radii * radius_m, evidence_behind_radii * radius_m,
+                             min_radius_px)
     kmin_sig, base = _significant(kmin, kmean, knoise, np.float32(noise_sigmas),
                                   np.float32(min_curvature_ratio / radius_m), np.float32(max_curvature_ratio / radius_m))
     use_rays = rays is not None
@@ -810,6 +823,22 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
             occ = _occluded_fraction(d, c[small], float(radius_m), float(fx), float(fy), float(cx), float(cy),
                                      float(occluder_radii * radius_m), rays_a, use_rays)
             ok[small[occ >= occluded_fraction]] = True
+        if bands is not None and bands[1].size and ok.any():
+            # the whole berry's depth must show a sphere's relief, significant for the noise the frame
+            # shows at that scale (depth_evidence); one partly hidden behind something nearer, less so
+            cand = np.flatnonzero(ok)
+            cc = c[cand]
+            with np.errstate(invalid="ignore", divide="ignore"):
+                uu = fx * cc[:, 0] / cc[:, 2] + cx
+                vv = fy * cc[:, 1] / cc[:, 2] + cy
+            ev = sphere_evidence(cut, uu, vv, cc[:, 2], radius_m, f, bands[0], bands[1], occluder_radii * radius_m,
+                                 evidence_behind_radii * radius_m)
+            need = np.full(cand.size, float(min_evidence))
+            if min_evidence_occluded < min_evidence:
+                occ = _occluded_fraction(d, cc, float(radius_m), float(fx), float(fy), float(cx), float(cy),
+                                         float(occluder_radii * radius_m), rays_a, use_rays)
+                need[occ >= occluded_fraction] = min_evidence_occluded
+            ok[cand[~(ev >= need)]] = False
         cand_c.append(c[ok]); cand_area.append(a[ok]); cand_cap.append(cap[ok]); cand_k.append(kk[ok])
         cand_sig.append(sg[ok])
         cand_lab.append(np.full(int(ok.sum()), k))

@@ -270,7 +270,10 @@ class DepthBerryDetector:
                                 min_area_occluded=pp.convex_min_area_occluded,
                                 occluded_fraction=pp.convex_occluded_fraction,
                                 occluder_radii=pp.convex_occluder_radii,
-                                min_radius_px=pp.convex_min_radius_px, want_mask=n > 0,
+                                min_radius_px=pp.convex_min_radius_px, min_evidence=pp.convex_min_evidence,
+                                min_evidence_occluded=pp.convex_min_evidence_occluded,
+                                evidence_behind_radii=pp.convex_evidence_behind_radii,
+                                evidence_min_ratio=pp.convex_evidence_min_ratio, want_mask=n > 0,
                                 rays=self._rays(cam))
             m = len(cb)
             ccen = cb.centres_m

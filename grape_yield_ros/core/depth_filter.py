@@ -4,12 +4,15 @@
   float 0..1 by :mod:`.units`).
 * Azure Kinect: the driver gives no confidence, but its active-IR image is the ToF
   signal amplitude, and a ToF camera's depth noise grows as the amplitude falls
-  (dark, far, grazing surfaces). We map it linearly::
+  (dark, far, grazing surfaces). We map it linearly, relative to the frame's own IR
+  level ``ref`` (the ``ir_reference_percentile`` of the IR over the pixels with depth: the
+  bright, near returns), so that a sensor's gain or exposure does not matter::
 
-      confidence = clip((IR - ir_zero_confidence) / (ir_full_confidence - ir_zero_confidence), 0, 1)
+      confidence = clip((IR / ref - ir_zero_fraction) / (ir_full_fraction - ir_zero_fraction), 0, 1)
 
-  With the defaults (20 and 180 counts) the paper's 0.5 threshold keeps pixels whose
-  IR amplitude is at least 100 counts.
+  With the defaults (0.06 and 0.53) the paper's 0.5 threshold keeps pixels whose IR is at
+  least 0.3 of the reference: 100 counts on the default simulator's field frames, where the
+  absolute mapping (``ir_reference_percentile = 0``: 20 and 180 counts) kept the same.
 * A frame with neither gives every valid pixel confidence 1 (nothing is dropped by
   confidence) - the depth's own invalid pixels (0 / NaN) are always dropped.
 
@@ -24,9 +27,40 @@ from ..errors import ParameterError
 from .params import DepthFilterParams
 
 
-def confidence_from_ir(ir: np.ndarray, params: DepthFilterParams = DepthFilterParams()) -> np.ndarray:
-    """Azure Kinect active-IR amplitude (H, W) (mono16 counts, any numeric dtype) -> float32 0..1."""
-    lo, hi = float(params.ir_zero_confidence), float(params.ir_full_confidence)
+def ir_reference(ir: np.ndarray, depth_m: np.ndarray | None, percentile: float) -> float:
+    """The frame's IR reference level: ``percentile`` of the IR over the pixels with valid depth
+    (all pixels without a depth map); NaN when there is no such pixel or the level is 0."""
+    a = np.asarray(ir, dtype=np.float32)
+    if depth_m is not None:
+        d = np.asarray(depth_m)
+        if d.shape == a.shape:
+            with np.errstate(invalid="ignore"):
+                a = a[np.isfinite(d) & (d > 0)]
+    a = a[np.isfinite(a)] if a.size else a
+    if a.size == 0:
+        return float("nan")
+    ref = float(np.percentile(a, percentile))
+    return ref if ref > 0 else float("nan")
+
+
+def confidence_from_ir(ir: np.ndarray, params: DepthFilterParams = DepthFilterParams(),
+                       depth_m: np.ndarray | None = None) -> np.ndarray:
+    """Azure Kinect active-IR amplitude (H, W) (mono16 counts, any numeric dtype) -> float32 0..1.
+
+    With ``ir_reference_percentile`` > 0 the ramp is relative to the frame's own IR level
+    (:func:`ir_reference`, over the pixels ``depth_m`` has a return for): an IR image ten times
+    brighter or dimmer (gain, exposure) gives the same confidence. With 0, absolute counts."""
+    if params.ir_reference_percentile > 0:
+        lo_f, hi_f = float(params.ir_zero_fraction), float(params.ir_full_fraction)
+        if not hi_f > lo_f:
+            raise ParameterError("depth_filter.ir_full_fraction", hi_f,
+                                 f"a value above depth_filter.ir_zero_fraction ({lo_f})")
+        ref = ir_reference(ir, depth_m, params.ir_reference_percentile)
+        if not np.isfinite(ref):
+            return np.zeros(np.shape(ir), np.float32)
+        lo, hi = lo_f * ref, hi_f * ref
+    else:
+        lo, hi = float(params.ir_zero_confidence), float(params.ir_full_confidence)
     if not hi > lo:
         raise ParameterError("depth_filter.ir_full_confidence", hi,
                              f"a value above depth_filter.ir_zero_confidence ({lo})")
@@ -41,7 +75,7 @@ def frame_confidence(frame, params: DepthFilterParams = DepthFilterParams()) -> 
     if frame.confidence is not None:
         return frame.confidence
     if frame.ir is not None:
-        return confidence_from_ir(frame.ir, params)
+        return confidence_from_ir(frame.ir, params, frame.depth_m)
     return None
 
 

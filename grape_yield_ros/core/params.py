@@ -146,6 +146,16 @@ class DepthFilterParams(StageParams):
                                             "confidence = clip((IR - zero) / (full - zero), 0, 1)", lo=0.0, hi=65535.0)
     ir_full_confidence: float = param(180.0, "Azure Kinect: active-IR amplitude that maps to confidence 1 (with the "
                                              "defaults the 0.5 threshold keeps IR >= 100 counts)", lo=1.0, hi=65535.0)
+    ir_reference_percentile: float = param(95.0, "Azure Kinect: confidence relative to the frame's own IR level, this "
+                                                 "percentile of the IR over the pixels with depth (the bright, near "
+                                                 "returns), so that no absolute count (sensor gain, exposure, the "
+                                                 "simulator's scale) matters; 0: the absolute counts "
+                                                 "ir_zero_confidence / ir_full_confidence", lo=0.0, hi=100.0)
+    ir_zero_fraction: float = param(0.06, "Azure Kinect, relative: IR / reference that maps to confidence 0",
+                                    lo=0.0, hi=10.0)
+    ir_full_fraction: float = param(0.53, "Azure Kinect, relative: IR / reference that maps to confidence 1 (with "
+                                          "the defaults the 0.5 threshold keeps IR >= 0.3 of the reference, as 100 "
+                                          "counts did on the default simulator's field frames)", lo=0.0, hi=10.0)
 
 
 @dataclass(frozen=True)
@@ -212,6 +222,24 @@ class PeakParams(StageParams):
                                             lo=0.0, hi=1.0)
     convex_occluder_radii: float = param(0.5, "convexity: ... prior radii in front of the sphere's surface to count as "
                                               "an occluder", lo=0.0, hi=10.0)
+    convex_min_evidence: float = param(5.0, "convexity, in frames whose noise is spatially correlated "
+                                            "(convex_evidence_min_ratio): a candidate is kept only when the depth over "
+                                            "its whole berry shows a sphere's relief by at least this many noise stds, "
+                                            "the noise measured in the frame at that scale (core/depth_evidence.py); "
+                                            "0: no such test", lo=0.0, hi=100.0)
+    convex_min_evidence_occluded: float = param(2.5, "convexity: ... this many for a candidate whose sphere is hidden "
+                                                     "behind something nearer (convex_occluded_fraction of its disk): "
+                                                     "its own pixels are few, and the occluder is evidence of its own",
+                                                lo=0.0, hi=100.0)
+    convex_evidence_min_ratio: float = param(1.4, "convexity: the berry-scale evidence is asked for in frames whose "
+                                                  "depth noise is spatially correlated, which the fine-scale tests "
+                                                  "(independent pixels) understate: Immerkaer's operator dilated to 3 px "
+                                                  "reads at least this x the undilated one (1 on white noise, 1.9 for "
+                                                  "a correlation of 0.5 px; depth_evidence.correlation_ratio); 0: always",
+                                             lo=0.0, hi=100.0)
+    convex_evidence_behind_radii: float = param(1.0, "convexity: in that fit, disk pixels farther than the sphere's "
+                                                     "centre by this many prior radii are background, not the berry",
+                                                lo=0.1, hi=10.0)
     convex_max_area: float = param(2.0, "convexity: largest convex region, fraction of pi r_px^2 (larger: not one "
                                         "berry)", lo=0.1, hi=100.0)
     convex_jump_radii: float = param(0.5, "convexity: a step between 4-neighbours larger than this many prior radii "

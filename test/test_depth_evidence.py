@@ -1,0 +1,112 @@
+"""Berry-scale depth evidence for spatially correlated noise (core/depth_evidence.py, issue 9).
+
+The probe of issue 9: white depth noise on a flat leaf gives no berries, the same noise
+correlated over 1 px gave 95-348 per frame. Noise fields are drawn on analytic planes and
+bunches of spheres and millimetre-quantised as a 16UC1 bag stores them.
+"""
+
+import numpy as np
+import pytest
+
+from grape_yield_ros.core.depth_berries import DepthBerryDetector
+from grape_yield_ros.core.depth_evidence import correlation_ratio, noise_scales, sphere_evidence, sphere_fits
+from grape_yield_ros.core.params import PipelineParams
+from grape_yield_ros.core.types import Calibration, CameraModel
+from grape_yield_ros.sim.sensor import correlated_normal
+
+from test_depth_convexity import CX, CY, F, H, R, W, plane, spheres
+
+
+def _mm(d):
+    return (np.round(d * 1000.0) / 1000.0).astype(np.float32)
+
+
+def _noisy(d, sigma_mm, corr_px, seed=0):
+    rng = np.random.default_rng(seed)
+    return _mm(d + correlated_normal(rng, d.shape, corr_px) * sigma_mm * 1e-3)
+
+
+def _bunch(z0=0.3, n=7):
+    cs = []
+    for i in range(-n, n + 1):
+        for j in range(-n, n + 1):
+            x = (i + 0.5 * (j % 2)) * 2 * R * 0.97
+            y = j * 2 * R * 0.97 * np.sqrt(3) / 2
+            if x * x + y * y < (n * 2 * R) ** 2 * 0.5:
+                cs.append((x, y, z0 + 0.002 * np.sin(i + j)))
+    cs = np.array(cs)
+    return spheres(plane(z0 + 0.05), cs, [R] * len(cs)), cs
+
+
+def _detector(**peaks):
+    cam = CameraModel(W, H, np.array([[F, 0, CX], [0, F, CY], [0, 0, 1.0]]))
+    params = PipelineParams.defaults().replace(**{f"peaks.{k}": v for k, v in peaks.items()})
+    return DepthBerryDetector(params, Calibration(cam, cam, np.eye(3), np.zeros(3)), model_path=False)
+
+
+def _kept(det, depth):
+    p = det.detect_depth(depth)
+    return p.take(p.kept)
+
+
+def test_a_sphere_reads_relief_and_no_quadrupole_a_plane_neither():
+    z = spheres(np.full((H, W), np.inf), [(0.0, 0.0, 0.3)], [R])
+    d = np.where(np.isfinite(z), z, plane(0.33)).astype(np.float32)
+    r = R * F / 0.3
+    one = lambda dd: sphere_fits(dd, np.array([CX]), np.array([CY]), np.array([0.3]), np.array([r]), R,  # noqa
+                                 0.5 * R, 1.0 * R, np.array([1]), 1.0)[0]
+    s = one(d)
+    assert s[0] > 100 * max(abs(s[1]), abs(s[2]))        # umbilic: no quadrupolar relief
+    assert s[3] > 0.9                                    # own share of the disk
+    flat = one(plane(0.293, 0.2, -0.1).astype(np.float32))
+    assert abs(flat[0]) < 1e-3 * s[0]
+
+
+def test_correlation_ratio_tells_correlated_noise_from_white_and_from_berries():
+    leaf = plane(0.4, 0.2, -0.1)
+    white = correlation_ratio(_noisy(leaf, 2.0, 0.0))
+    corr = correlation_ratio(_noisy(leaf, 2.0, 1.0))
+    bunch, _ = _bunch(0.3)
+    berries = correlation_ratio(_noisy(bunch, 1.0, 0.0))
+    assert white < 1.15 and berries < 1.3, (white, berries)
+    assert corr > 3.0, corr
+
+
+@pytest.mark.parametrize("corr", [0.0, 1.0, 2.0])
+def test_the_evidence_on_pure_noise_is_a_unit_z_score_whatever_the_correlation(corr):
+    d = _noisy(plane(0.4, 0.2, -0.1), 2.0, corr, seed=3)
+    edges, scales = noise_scales(d, R, F, 0.5 * R, 1.0 * R)
+    rng = np.random.default_rng(1)
+    us, vs = rng.uniform(40, W - 40, 300), rng.uniform(40, H - 40, 300)
+    zc = d[vs.astype(int), us.astype(int)] + R
+    z = sphere_evidence(d, us, vs, zc, R, F, edges, scales, 0.5 * R, 1.0 * R)
+    z = z[np.isfinite(z)]
+    assert z.size > 250
+    assert abs(np.mean(z)) < 0.3
+    assert 0.75 < np.std(z) < 1.3, np.std(z)
+
+
+@pytest.mark.parametrize("z0, sigma_mm", [(0.55, 1.0), (0.55, 2.0), (0.3, 1.0), (0.3, 2.0)])
+def test_correlated_noise_on_a_flat_leaf_gives_no_berries(z0, sigma_mm):
+    d = _noisy(plane(z0, 0.2, -0.1), sigma_mm, 1.0, seed=5)
+    assert len(_kept(_detector(), d)) <= 1
+    # the probe of issue 9: without the berry-scale evidence the fine-scale tests see berries
+    if z0 > 0.5:
+        assert len(_kept(_detector(convex_min_evidence=0.0), d)) > 50
+
+
+def test_berries_in_correlated_noise_are_found_and_nothing_else():
+    d, cs = _bunch(0.3)
+    k = _kept(_detector(), _noisy(d, 1.0, 1.0, seed=2))
+    centres = k.points_d + R * k.points_d / np.linalg.norm(k.points_d, axis=1, keepdims=True)
+    dist = np.linalg.norm(centres[:, None, :] - cs[None], axis=2).min(axis=1)
+    assert np.count_nonzero(dist < R) >= 0.5 * len(cs)
+    assert np.count_nonzero(dist >= R) <= 2
+
+
+def test_white_noise_frames_are_left_as_the_fine_scale_tests_find_them():
+    d, _ = _bunch(0.3)
+    dn = _noisy(d, 1.0, 0.0, seed=4)
+    a, b = _kept(_detector(), dn), _kept(_detector(convex_min_evidence=0.0), dn)
+    assert len(a) >= 85
+    assert np.array_equal(a.u, b.u) and np.array_equal(a.v, b.v)
