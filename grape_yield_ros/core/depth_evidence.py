@@ -235,7 +235,7 @@ def _immerkaer_pair(d, stride):
     return out[:m]
 
 
-def correlation_ratio(depth: np.ndarray, stride: int = 2, min_samples: int = 200) -> float:
+def correlation_ratio(depth: np.ndarray, stride: int = 3, min_samples: int = 200) -> float:
     """How spatially correlated the frame's depth noise is: the robust scale (mean of the smaller
     half) of Immerkaer's operator dilated to taps 3 px apart over that of the undilated one.
 

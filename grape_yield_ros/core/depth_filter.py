@@ -27,13 +27,15 @@ from ..errors import ParameterError
 from .params import DepthFilterParams
 
 
-def ir_reference(ir: np.ndarray, depth_m: np.ndarray | None, percentile: float) -> float:
+def ir_reference(ir: np.ndarray, depth_m: np.ndarray | None, percentile: float, stride: int = 3) -> float:
     """The frame's IR reference level: ``percentile`` of the IR over the pixels with valid depth
-    (all pixels without a depth map); NaN when there is no such pixel or the level is 0."""
-    a = np.asarray(ir, dtype=np.float32)
+    (all pixels without a depth map), on every ``stride``-th row and column; NaN when there is
+    no such pixel or the level is 0."""
+    a = np.asarray(ir)[::stride, ::stride].astype(np.float32)
     if depth_m is not None:
         d = np.asarray(depth_m)
-        if d.shape == a.shape:
+        if d.shape == np.shape(ir):
+            d = d[::stride, ::stride]
             with np.errstate(invalid="ignore"):
                 a = a[np.isfinite(d) & (d > 0)]
     a = a[np.isfinite(a)] if a.size else a
