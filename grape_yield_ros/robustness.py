@@ -1,4 +1,4 @@
-"""The depth stage over every simulator sensor variant x profile (issue 9; ``grape-yield robustness``).
+"""The depth stage over every simulator sensor variant x profile (``grape-yield robustness``).
 
 For each sensor variant (:data:`.sim.sensor.VARIANTS`) and profile, bags are simulated on
 the report seeds (never tuned on: :data:`REPORT_FIELD_SEEDS`, :data:`REPORT_VINE_SEEDS`),

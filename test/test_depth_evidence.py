@@ -1,7 +1,7 @@
-"""Berry-scale depth evidence for spatially correlated noise (core/depth_evidence.py, issue 9).
+"""Berry-scale depth evidence for spatially correlated noise (core/depth_evidence.py).
 
-The probe of issue 9: white depth noise on a flat leaf gives no berries, the same noise
-correlated over 1 px gave 95-348 per frame. Noise fields are drawn on analytic planes and
+The probe: white depth noise on a flat leaf gives no berries; the same noise correlated over
+1 px must give none either. Noise fields are drawn on analytic planes and
 bunches of spheres and millimetre-quantised as a 16UC1 bag stores them.
 """
 
@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from grape_yield_ros.core.depth_berries import DepthBerryDetector
-from grape_yield_ros.core.depth_evidence import correlation_ratio, noise_scales, sphere_evidence, sphere_fits
+from grape_yield_ros.core.convexity import correlation_ratio
+from grape_yield_ros.core.depth_evidence import noise_scales, sphere_evidence, sphere_fits
 from grape_yield_ros.core.params import PipelineParams
 from grape_yield_ros.core.types import Calibration, CameraModel
 from grape_yield_ros.sim.sensor import correlated_normal
@@ -54,7 +55,7 @@ def test_a_sphere_reads_relief_and_no_quadrupole_a_plane_neither():
     d = np.where(np.isfinite(z), z, plane(0.33)).astype(np.float32)
     r = R * F / 0.3
     one = lambda dd: sphere_fits(dd, np.array([CX]), np.array([CY]), np.array([0.3]), np.array([r]), R,  # noqa
-                                 0.5 * R, 1.0 * R, np.array([1]), 1.0)[0]
+                                 0.5 * R, 1.0 * R, np.array([1]))[0]
     s = one(d)
     assert s[0] > 100 * max(abs(s[1]), abs(s[2]))        # umbilic: no quadrupolar relief
     assert s[3] > 0.9                                    # own share of the disk
@@ -90,7 +91,7 @@ def test_the_evidence_on_pure_noise_is_a_unit_z_score_whatever_the_correlation(c
 def test_correlated_noise_on_a_flat_leaf_gives_no_berries(z0, sigma_mm):
     d = _noisy(plane(z0, 0.2, -0.1), sigma_mm, 1.0, seed=5)
     assert len(_kept(_detector(), d)) <= 1
-    # the probe of issue 9: without the berry-scale evidence the fine-scale tests see berries
+    # the probe: without the berry-scale evidence the fine-scale tests see berries
     if z0 > 0.5:
         assert len(_kept(_detector(convex_min_evidence=0.0), d)) > 50
 

@@ -1,4 +1,4 @@
-"""``grape-yield robustness`` (issue 9): the matrix runs end to end and its figures are the scorer's."""
+"""``grape-yield robustness``: the matrix runs end to end and its figures are the scorer's."""
 
 import json
 

@@ -1,4 +1,4 @@
-"""Simulator sensor variants (sim/sensor.py, issue 9): each effect does what the README table says,
+"""Simulator sensor variants (sim/sensor.py): each effect does what the README table says,
 the default sensor is the simulator as it was, and the truth never depends on the sensor."""
 
 import json

@@ -49,7 +49,7 @@ Algorithm (all sizes follow the expected berry radius in pixels at each pixel's 
    surface nearer than the sphere by ``occluder_radii * R`` (the neighbour or leaf in front;
    a pixel counts only with its 4-neighbours, so netting strings do not). A half-hidden
    berry shows a small convex sliver; a small convex blob on an unoccluded leaf is noise.
-   In a frame whose noise is spatially correlated (:func:`.depth_evidence.correlation_ratio`
+   In a frame whose noise is spatially correlated (:func:`correlation_ratio`
    at least ``evidence_min_ratio``), which the per-pixel noise estimate (independent pixels)
    understates, a region must also show a sphere's relief over its whole berry by
    ``min_evidence`` noise stds measured at that scale (``min_evidence_occluded`` where its
@@ -77,7 +77,7 @@ import cv2
 import numba
 import numpy as np
 
-from .depth_evidence import correlation_ratio, noise_scales, sphere_evidence
+from .depth_evidence import noise_scales, sphere_evidence
 
 #: smallest level's expected berry radius in px, and the ratio between levels
 _R0_PX = 3.0
@@ -497,16 +497,46 @@ def curvature_maps(depth_m: np.ndarray, focal_px: float, radius_m: float, *, sig
 IMMERKAER_Q1 = 0.31864 * 6.0
 
 
-def immerkaer(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def immerkaer(img: np.ndarray, dilation: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """|Immerkaer's operator| (the product of the two 1-D second differences, 3x3; zero on any
-    quadric) of a NaN-invalid float32 image, and where its 3x3 window is all valid."""
+    quadric) of a NaN-invalid float32 image, its taps ``dilation`` px apart, and where all nine
+    taps are valid."""
     ok = img == img
-    k = np.array([1.0, -2.0, 1.0], np.float32)
+    d = int(dilation)
+    k = np.zeros(2 * d + 1, np.float32)
+    k[0], k[d], k[2 * d] = 1.0, -2.0, 1.0
     r = np.abs(cv2.sepFilter2D(np.where(ok, img, np.float32(0.0)).astype(np.float32), -1, k, k,
                                borderType=cv2.BORDER_CONSTANT))
-    full = cv2.erode(ok.view(np.uint8), np.ones((3, 3), np.uint8), borderType=cv2.BORDER_CONSTANT,
-                     borderValue=0).view(bool)
+    taps = np.zeros((2 * d + 1, 2 * d + 1), np.uint8)
+    taps[::d, ::d] = 1
+    full = cv2.erode(ok.view(np.uint8), taps, borderType=cv2.BORDER_CONSTANT, borderValue=0).view(bool)
     return r, full
+
+
+def correlation_ratio(depth_m: np.ndarray, stride: int = 3, dilation: int = 3, min_samples: int = 200) -> float:
+    """How spatially correlated a depth map's noise is: the robust scale (mean of the smaller
+    half) of :func:`immerkaer` with taps ``dilation`` px apart over that of the undilated one, at
+    every ``stride``-th pixel where both have all their taps valid.
+
+    The operator is zero on any quadric, so slopes, berries and leaves barely count. On white
+    noise both read the same (1); on noise correlated over a Gaussian of ``sc`` px the ratio is
+    ``(6 - 8 rho(3) + 2 rho(6)) / (6 - 8 rho(1) + 2 rho(2))`` with ``rho(d) = exp(-d^2 / 4 sc^2)``
+    (1.9 at 0.5 px, 10 at 1 px; less where millimetre quantisation adds white noise). NaN with
+    too few samples."""
+    d = np.ascontiguousarray(depth_m, np.float32)
+    if d.ndim != 2 or min(d.shape) <= 2 * dilation:
+        return float("nan")
+    r1, f1 = immerkaer(d, 1)
+    rk, fk = immerkaer(d, dilation)
+    o, s = int(dilation), int(stride)
+    sel = (f1 & fk)[o::s, o::s]
+    a1, ak = r1[o::s, o::s][sel], rk[o::s, o::s][sel]
+    if a1.size < min_samples:
+        return float("nan")
+    h = a1.size // 2
+    m1 = float(np.mean(np.partition(a1, h)[:h]))
+    mk = float(np.mean(np.partition(ak, h)[:h]))
+    return mk / m1 if m1 > 0 else float("inf")
 
 
 def block_noise(depth_m: np.ndarray, block_px: int = 8) -> np.ndarray:

@@ -4,25 +4,21 @@ The convex regions of :mod:`.convexity` are found at a fine scale (a fifth of a 
 radius), so that touching and half-hidden berries come apart, and tested against a noise
 estimate that assumes independent pixels. Every real ToF's noise is spatially correlated
 (depth-engine filtering, a phone vendor's smoothing, lens blur): then that estimate reads a
-fraction of the noise, and blobs of noise on a flat leaf pass as berries (issue 9: correlated
-over 1 px, 1-2 mm gave 95-348 false berries per frame). Two measurements answer it:
+fraction of the noise, and blobs of noise on a flat leaf pass as berries. Where
+:func:`.convexity.correlation_ratio` says a frame's noise is correlated, each candidate must
+also show the evidence below; on white noise the fine-scale tests are right and nothing changes.
 
-* :func:`correlation_ratio`: Immerkaer's operator (zero on any quadric, so berries and slopes
-  barely count) dilated to taps 3 px apart, over the undilated one: 1 on white noise, more on
-  correlated noise. Above ``convex_evidence_min_ratio`` the frame's candidates must also show
-  the evidence below; on white noise the fine-scale tests are right and nothing changes.
-* the evidence, a matched filter over the whole berry: over the disk of the candidate's
-  sphere (its projected centre, ``r_px = R f / z``) the pixels that are its own (not an
-  occluder nearer than its apex by ``occ_tol``, not background farther than its centre by
-  ``behind_tol``) are fitted by ``c + p x + q y + beta h + g1 h cos 2t + g2 h sin 2t``, with
-  ``h = R (1 - sqrt(1 - rho^2))`` the relief of a sphere of radius R (``beta = 1`` on the
-  sphere, 0 on any plane: a leaf, whatever its tilt) and ``t`` the polar angle.
+The evidence is a matched filter over the whole berry: over the disk of the candidate's
+sphere (its projected centre, ``r_px = R f / z``) the pixels that are its own (not an
+occluder nearer than its apex by ``occ_tol``, not background farther than its centre by
+``behind_tol``) are fitted by ``c + p x + q y + beta h + g1 h cos 2t + g2 h sin 2t``, with
+``h = R (1 - sqrt(1 - rho^2))`` the relief of a sphere of radius R (``beta = 1`` on the
+sphere, 0 on any plane: a leaf, whatever its tilt) and ``t`` the polar angle.
 
 The noise of ``beta`` is measured, not modelled. A sphere is umbilic: its relief has no
-quadrupolar part (``g1 = g2 = 0``), while noise gives ``g1, g2`` as much as ``beta`` - white
-or correlated, whatever its spectrum (on noise planes correlated over 0-2 px the stds of
-``beta`` and ``g`` agree within 6 %). So the same fit at a lattice of points over the frame,
-per depth band (the noise grows with range), gives the scale from the lower quartile of
+quadrupolar part (``g1 = g2 = 0``), while noise gives ``g1, g2`` as much as ``beta``, white or
+correlated, whatever its spectrum. So the same fit at a lattice of points over the frame, per
+depth band (the noise grows with range), gives the scale from the lower quartile of
 ``|(g1, g2)|`` (creases and canes, which do have a quadrupolar relief, fall in the upper
 quartiles), and the evidence is ``beta`` over that scale: a z-score whose null distribution
 does not depend on the sensor.
@@ -39,16 +35,14 @@ _RAYLEIGH_Q = float(np.sqrt(-2.0 * np.log(1.0 - _Q)))
 
 
 @numba.njit(cache=True, nogil=True)
-def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps, disk):
+def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps):
     """Least-squares fit of ``depth ~ c + p x + q y + beta h + g1 h cos 2t + g2 h sin 2t`` over each
     candidate's own pixels: ``h = R (1 - sqrt(1 - rho^2))`` the relief of a sphere of radius R
     (``beta = 1``; 0 on any plane), ``t`` the polar angle, so that ``g1, g2`` are the relief's
     deviatoric (quadrupolar) part, 0 on a sphere, which noise alone gives. The disk of ``r_px[i]`` px
     around (us[i], vs[i]) (the projected centre); pixels nearer than the sphere's apex depth
     ``zc[i] - R`` by more than ``occ_tol`` (an occluder) or farther than its centre by more than
-    ``behind_tol`` (background) left out; a lattice of ``steps[i]`` px; only the pixels within
-    ``disk`` of the radius (the central cap: a berry smaller than the prior radius, whose disk is
-    smaller, is still all there, and its neighbours are not).
+    ``behind_tol`` (background) left out; a lattice of ``steps[i]`` px.
 
     Returns (n, 4): beta, g1, g2 in units of their own white-noise std (so that with white noise
     of std s each is N(0, s^2) apart from the signal: metres) and the own share of the disk; NaN
@@ -62,7 +56,7 @@ def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps, d
     for i in range(n):
         r = r_px[i]
         st = max(1, int(steps[i]))
-        kr = int(disk * r / st + 1.0)
+        kr = int(r / st + 1.0)
         u0 = us[i]
         v0 = vs[i]
         if not (u0 == u0 and v0 == v0 and r > 0):
@@ -81,7 +75,7 @@ def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps, d
                 dx = (x - u0) / r
                 dy = (y - v0) / r
                 rho2 = dx * dx + dy * dy
-                if rho2 >= disk * disk:
+                if rho2 >= 1.0:
                     continue
                 n_disk += 1
                 if y < 0 or y >= H or x < 0 or x >= W:
@@ -124,6 +118,14 @@ def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps, d
     return out
 
 
+def _fits(depth, us, vs, zc, radius_m, focal_px, occ_tol, behind_tol, points_per_radius):
+    """:func:`sphere_fits` at the prior radius's projection, about ``points_per_radius`` lattice
+    points across each radius."""
+    r = radius_m * focal_px / zc
+    return sphere_fits(depth, us, vs, zc, r, float(radius_m), float(occ_tol), float(behind_tol),
+                       np.maximum(1, np.floor(r / points_per_radius)).astype(np.int64))
+
+
 def _lattice(valid: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """About ``n`` pixels of ``valid`` on a regular lattice (columns, rows as float64)."""
     H, W = valid.shape
@@ -142,7 +144,7 @@ BAND_RATIO = 1.25
 
 def noise_scales(depth: np.ndarray, radius_m: float, focal_px: float, occ_tol: float, behind_tol: float,
                  min_radius_px: float = 0.0, samples: int = 400, points_per_radius: float = 6.0,
-                 disk: float = 1.0, min_samples: int = 15) -> tuple[np.ndarray, np.ndarray]:
+                 min_samples: int = 15) -> tuple[np.ndarray, np.ndarray]:
     """The noise std of the sphere fit's coefficients (m, in the units :func:`sphere_fits` gives
     them) by depth band: ``(band edges (m, increasing), scale per band)``, from the Rayleigh
     scale of the deviatoric ``|(g1, g2)|`` (its lower quartile) over a lattice of points of the
@@ -157,10 +159,7 @@ def noise_scales(depth: np.ndarray, radius_m: float, focal_px: float, occ_tol: f
     if us.size < min_samples:
         return np.zeros(0), np.zeros(0)
     zc = depth[vs.astype(np.int64), us.astype(np.int64)].astype(np.float64) + radius_m
-    r = radius_m * focal_px / zc
-    fits = sphere_fits(depth, us, vs, zc, r, float(radius_m), float(occ_tol),
-                       float(behind_tol), np.maximum(1, np.floor(disk * r / points_per_radius)).astype(np.int64),
-                       float(disk))
+    fits = _fits(depth, us, vs, zc, radius_m, focal_px, occ_tol, behind_tol, points_per_radius)
     g = np.hypot(fits[:, 1], fits[:, 2])
     ok = np.isfinite(g)
     if ok.sum() < min_samples:
@@ -185,8 +184,8 @@ def noise_scales(depth: np.ndarray, radius_m: float, focal_px: float, occ_tol: f
 
 
 def sphere_evidence(depth: np.ndarray, us, vs, zc, radius_m: float, focal_px: float, edges: np.ndarray,
-                    scales: np.ndarray, occ_tol: float, behind_tol: float, points_per_radius: float = 6.0,
-                    disk: float = 1.0) -> np.ndarray:
+                    scales: np.ndarray, occ_tol: float, behind_tol: float,
+                    points_per_radius: float = 6.0) -> np.ndarray:
     """z-score (n,) of the sphere relief ``beta`` of candidates centred at pixels (us, vs) with
     centre depth ``zc`` (m): ``beta`` over the noise scale of its depth band (:func:`noise_scales`;
     nearest band outside them); NaN where no fit."""
@@ -194,61 +193,8 @@ def sphere_evidence(depth: np.ndarray, us, vs, zc, radius_m: float, focal_px: fl
     if us.size == 0 or scales.size == 0:
         return np.full(us.size, np.nan)
     zc = np.asarray(zc, np.float64)
-    r = radius_m * focal_px / zc
-    fits = sphere_fits(depth, us, np.asarray(vs, np.float64), zc, r,
-                       float(radius_m), float(occ_tol), float(behind_tol),
-                       np.maximum(1, np.floor(disk * r / points_per_radius)).astype(np.int64), float(disk))
+    fits = _fits(depth, us, np.asarray(vs, np.float64), zc, radius_m, focal_px, occ_tol, behind_tol,
+                 points_per_radius)
     band = np.clip(np.searchsorted(edges, zc, side="right") - 1, 0, scales.size - 1)
     with np.errstate(invalid="ignore", divide="ignore"):
         return fits[:, 0] / scales[band]
-
-
-@numba.njit(cache=True, nogil=True)
-def _immerkaer_pair(d, stride):
-    """|Immerkaer's operator| undilated and dilated by 3, at every ``stride``-th pixel where all 18
-    taps are valid: (n, 2) float32."""
-    H, W = d.shape
-    out = np.empty(((H // stride + 1) * (W // stride + 1), 2), np.float32)
-    m = 0
-    for y in range(3, H - 3, stride):
-        for x in range(3, W - 3, stride):
-            ok = True
-            a1 = 0.0
-            a2 = 0.0
-            for i in range(3):
-                ci = 1.0 if i != 1 else -2.0
-                for j in range(3):
-                    cj = 1.0 if j != 1 else -2.0
-                    v1 = d[y + i - 1, x + j - 1]
-                    v2 = d[y + 3 * (i - 1), x + 3 * (j - 1)]
-                    if not (v1 == v1 and v2 == v2):
-                        ok = False
-                        break
-                    a1 += ci * cj * v1
-                    a2 += ci * cj * v2
-                if not ok:
-                    break
-            if ok:
-                out[m, 0] = abs(a1)
-                out[m, 1] = abs(a2)
-                m += 1
-    return out[:m]
-
-
-def correlation_ratio(depth: np.ndarray, stride: int = 3, min_samples: int = 200) -> float:
-    """How spatially correlated the frame's depth noise is: the robust scale (mean of the smaller
-    half) of Immerkaer's operator dilated to taps 3 px apart over that of the undilated one.
-
-    The operator is zero on any quadric, so slopes, berries and leaves barely count. On white
-    noise both read the same (1); on noise correlated over a Gaussian of ``sc`` px the ratio is
-    ``(6 - 8 rho(3) + 2 rho(6)) / (6 - 8 rho(1) + 2 rho(2))`` with ``rho(d) = exp(-d^2 / 4 sc^2)``:
-    1.9 at 0.5 px, 10 at 1 px (less where millimetre quantisation adds white noise). Measured on
-    the simulator's white-noise frames: 1.0-1.3 (berries' scattering peaks add a little); with
-    noise correlated over 1-2 px: 2.2-14. NaN with too few samples."""
-    a = _immerkaer_pair(np.ascontiguousarray(depth, np.float32), int(stride))
-    if a.shape[0] < min_samples:
-        return float("nan")
-    h = a.shape[0] // 2
-    m1 = float(np.mean(np.partition(a[:, 0], h)[:h]))
-    m2 = float(np.mean(np.partition(a[:, 1], h)[:h]))
-    return m2 / m1 if m1 > 0 else float("inf")

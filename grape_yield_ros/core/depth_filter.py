@@ -11,8 +11,8 @@
       confidence = clip((IR / ref - ir_zero_fraction) / (ir_full_fraction - ir_zero_fraction), 0, 1)
 
   With the defaults (0.06 and 0.53) the paper's 0.5 threshold keeps pixels whose IR is at
-  least 0.3 of the reference: 100 counts on the default simulator's field frames, where the
-  absolute mapping (``ir_reference_percentile = 0``: 20 and 180 counts) kept the same.
+  least 0.3 of the reference. ``ir_reference_percentile = 0`` maps absolute counts instead
+  (``ir_zero_confidence`` / ``ir_full_confidence``).
 * A frame with neither gives every valid pixel confidence 1 (nothing is dropped by
   confidence) - the depth's own invalid pixels (0 / NaN) are always dropped.
 

@@ -154,8 +154,8 @@ class DepthFilterParams(StageParams):
     ir_zero_fraction: float = param(0.06, "Azure Kinect, relative: IR / reference that maps to confidence 0",
                                     lo=0.0, hi=10.0)
     ir_full_fraction: float = param(0.53, "Azure Kinect, relative: IR / reference that maps to confidence 1 (with "
-                                          "the defaults the 0.5 threshold keeps IR >= 0.3 of the reference, as 100 "
-                                          "counts did on the default simulator's field frames)", lo=0.0, hi=10.0)
+                                          "the defaults the 0.5 threshold keeps IR >= 0.3 of the reference)",
+                                    lo=0.0, hi=10.0)
 
 
 @dataclass(frozen=True)
@@ -235,7 +235,7 @@ class PeakParams(StageParams):
                                                   "depth noise is spatially correlated, which the fine-scale tests "
                                                   "(independent pixels) understate: Immerkaer's operator dilated to 3 px "
                                                   "reads at least this x the undilated one (1 on white noise, 1.9 for "
-                                                  "a correlation of 0.5 px; depth_evidence.correlation_ratio); 0: always",
+                                                  "a correlation of 0.5 px; convexity.correlation_ratio); 0: always",
                                              lo=0.0, hi=100.0)
     convex_evidence_behind_radii: float = param(1.0, "convexity: in that fit, disk pixels farther than the sphere's "
                                                      "centre by this many prior radii are background, not the berry",

@@ -236,10 +236,7 @@ def render_depth(scene: Scene, cam: CameraModel, p: SimParams, rng: np.random.Ge
         ang_r = np.arcsin(np.clip(rad / dist, 0, 1))
         cosang = np.clip(np.einsum("ij,ij->i", rays[bm], cdir[bi]), -1, 1)
         rho = np.arccos(cosang) / ang_r[bi]
-        if s.bias_shape == "gauss" and s.bias_radii is None and s.age == 0:
-            bias[bm] = h[bi] * (1.0 - np.exp(-rho ** 2 / (2.0 * w[bi] ** 2)))
-        else:
-            bias[bm] = berry_bias(rho, h[bi], w[bi], rad[bi], s)
+        bias[bm] = berry_bias(rho, h[bi], w[bi], rad[bi], s)
     rng_meas = rng_true + bias
     cosi = np.abs(np.einsum("ijk,ijk->ij", nrm, rays))
     amp = np.where(hit & (rng_true < p.max_range_m), ir * cosi / (rng_true / 0.3) ** 2, 0.0)
@@ -269,15 +266,15 @@ def render_depth(scene: Scene, cam: CameraModel, p: SimParams, rng: np.random.Ge
     else:
         std = np.full(A.shape, noise_ref * 1e-3) * (np.where(np.isfinite(r_mix), r_mix, 0.3) / 0.3) ** 2
     valid = A >= p.amp_min
-    if not s.is_default:
-        # the sensor variant's effects on the pixel values (the scene is untouched)
+    if (s.multipath_mm > 0 or s.ir_scatter > 0) and nb_:
+        # the sensor's light paths inside and between berries (the scene is untouched)
         pix_ids = ids[ss // 2::ss, ss // 2::ss]
         berry_px = (pix_ids >= 0) & (pix_ids < nb_)
-        if s.multipath_mm > 0 and nb_:
+        if s.multipath_mm > 0:
             rmed = float(np.median([b.radius for b in scene.berries]))
             zmed = float(np.median(r_mix[berry_px])) if berry_px.any() else 0.3
             r_mix = r_mix + multipath_bias(r_mix, berry_px, rmed * cam.fx / zmed, rmed, s.multipath_mm * 1e-3)
-        if s.ir_scatter > 0 and nb_:
+        if s.ir_scatter > 0:
             Cb = np.array([b.centre for b in scene.berries])
             r_px = np.array([b.radius for b in scene.berries]) * cam.fx / np.maximum(Cb[:, 2], 1e-3)
             A = ir_scatter(A, pix_ids, nb_, r_px, s)
@@ -304,11 +301,7 @@ def render_depth(scene: Scene, cam: CameraModel, p: SimParams, rng: np.random.Ge
         z_noisy, valid = vendor_smooth(z_noisy, valid, std * dz, s)
     conf = (1.0 - np.exp(-np.maximum(A_obs, 0) / (p.conf_amp_half * (1.0 + B / 0.3)))) * np.exp(-spread / p.conf_edge_m)
     conf = np.where(valid, conf, 0.0)
-    if s.is_default:
-        if quantise_depth16:
-            conf = quantise_confidence_depth16(conf)
-    else:
-        conf = np.where(valid, map_confidence(conf, s, quantise_confidence_depth16 if quantise_depth16 else None), 0.0)
+    conf = np.where(valid, map_confidence(conf, s, quantise_confidence_depth16 if quantise_depth16 else None), 0.0)
     depth = np.where(valid, z_noisy, np.nan).astype(np.float32)
     depth_clean = np.where(valid, z_clean, np.nan).astype(np.float32)
     irimg = np.clip(A_obs * 3000.0 * s.ir_gain + (rng.standard_normal(A.shape) * 3.0 if p.noise else 0.0), 0, 65535)

@@ -2,7 +2,7 @@
 
 The default ToF model (:mod:`.render`) has white, amplitude-dependent noise, a Gaussian
 scattering bias that is zero at a berry's apex, a clean Lambert IR image and a fixed
-confidence curve. Real sensors differ in each of these (issue 9), so a detector tuned on
+confidence curve. Real sensors differ in each of these, so a detector tuned on
 the default alone is tuned to our simulator. A :class:`SensorModel` names the departures;
 :data:`VARIANTS` holds the named ones (the README's table), :func:`random_sensor` draws one
 per frame from the documented ranges. The scene, and so the ground truth, never depends on
