@@ -16,7 +16,13 @@ PYTEST_ARGS ?=
 SETUP_INPUTS := setup.py setup.cfg package.xml constraints.txt requirements-ros.txt tools/build_interfaces.py \
                 $(wildcard msg_defs/*/msg/*.msg msg_defs/*/CMakeLists.txt msg_defs/*/package.xml)
 
-.PHONY: setup demo test bench clean
+# The training extra (torch, ultralytics: several GB) lives in a venv of its own, so that the
+# runtime's .venv never holds it: make train-setup, then .venv-train/bin/grape-yield train-yolo ...
+TRAIN_VENV  := .venv-train
+TRAIN_PY    := $(TRAIN_VENV)/bin/python
+TRAIN_STAMP := $(TRAIN_VENV)/.grape-yield-train-setup
+
+.PHONY: setup demo test bench clean train-setup test-train
 
 setup: $(STAMP)
 
@@ -34,8 +40,20 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -q $(PYTEST_ARGS) test
 
+train-setup: $(TRAIN_STAMP)
+
+$(TRAIN_STAMP): setup.py setup.cfg constraints.txt
+	@echo "== set-up: training environment in $(TRAIN_VENV) (torch, ultralytics, onnx)"
+	@test -x $(TRAIN_PY) || $(PYTHON) -m venv $(TRAIN_VENV)
+	$(TRAIN_PY) -m pip install --disable-pip-version-check -q -e '.[train,test]'
+	@touch $(TRAIN_STAMP)
+
+# the tests that need the training extra (skipped by `make test`, whose venv has none)
+test-train: $(TRAIN_STAMP)
+	$(TRAIN_PY) -m pytest -q $(PYTEST_ARGS) test/test_train_yolo.py
+
 bench: $(STAMP)
 	$(VENV)/bin/grape-yield bench
 
 clean:
-	rm -rf $(VENV) build install log out .pytest_cache
+	rm -rf $(VENV) $(TRAIN_VENV) build install log out .pytest_cache

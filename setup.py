@@ -25,8 +25,11 @@ setup(
     install_requires=["numpy", "scipy", "opencv-python-headless", "onnxruntime", "pyyaml", "rosbags", "mcap",
                       "numba"],
     extras_require={
-        # Training only: never imported by the runtime. ultralytics is AGPL-3.0.
-        "train": ["torch==2.14.1", "onnx==1.23.2"],
+        # Training only: never imported by the runtime. ultralytics is AGPL-3.0. torch 2.14.1 with
+        # torchvision 0.29.1 (pip takes both from local disk for Python 3.11 here; torchvision from
+        # PyPI fails beside torch 2.13's CPU build). ultralytics pulls opencv-python beside the
+        # runtime's opencv-python-headless, so `make train-setup` keeps it in a venv of its own.
+        "train": ["torch==2.14.1", "torchvision==0.29.1", "ultralytics==8.4.190", "onnx==1.23.2"],
         # Anchors for `grape-yield bench` (the alternatives a user would otherwise run).
         # open3d-cpu needs the system library libusb-1.0 (Debian: libusb-1.0-0) to import.
         "bench": ["open3d-cpu==0.20.0", "findpeaks==2.7.5"],
