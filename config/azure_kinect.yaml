@@ -71,6 +71,31 @@
       depth_range_radii: 2.86
       submap_px: 20
       depth_range_mm: 20.0
+    yolo:
+      model_path: ''
+      conf_threshold: 0.25
+      iou_threshold: 0.5
+      max_detections: 3000
+      provider: auto
+      threads: 0
+      tile_overlap: 0.25
+      max_upscale: 2.0
+      near_depth_percentile: 5.0
+      depth_range_factor: 1.5
+      min_size_fraction: 0.6
+    snapping:
+      enabled: true
+      alpha: 0.5
+      iterations: 50
+      max_travel_px: 15.0
+      min_box_radius_mm: 2.0
+      min_depth_fill: 0.3
+      max_box_radius_mm: 16.0
+    fusion:
+      merge_radii: 0.6
+      claim_radii: 1.0
+      knn_k: 3
+      knn_max_radii: 8.0
     berry:
       prior_radius_mm: 7.0
     yield:

@@ -82,10 +82,12 @@ def test_truncated_bag_keeps_frames_done_and_fails_clearly(tmp_path):
     assert not list(out.glob(".*partial"))
 
 
-def test_unknown_detector_refused_clearly(note10_bag, tmp_path, capsys):
+def test_missing_yolo_model_refused_clearly(note10_bag, tmp_path, caplog):
     bag, _, _ = note10_bag
-    rc = main(["process", str(bag), "-o", str(tmp_path / "o"), "--detector", "yolo"])
-    assert rc == 2
+    missing = tmp_path / "no_such_model.onnx"
+    rc = main(["process", str(bag), "-o", str(tmp_path / "o"), "--detector", "yolo", "--yolo-model", str(missing)])
+    assert rc == 2 and str(missing) in caplog.text and "does not exist" in caplog.text
+    assert not (tmp_path / "o" / "berries.csv").exists()
 
 
 def test_sample_bag_frames_are_gps_tagged(tmp_path):

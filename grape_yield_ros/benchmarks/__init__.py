@@ -35,6 +35,7 @@ MODULES: tuple[str, ...] = (
     "registration",
     "peaks",
     "pipeline",
+    "yolo",
 )
 
 NOT_INSTALLED = "anchor not installed: "

@@ -5,16 +5,36 @@ HELP = "precision, recall and count R^2 of a process output against a simulator 
 
 
 def add_arguments(p):
-    p.add_argument("out", metavar="OUT", help="output directory of `grape-yield process`")
-    p.add_argument("truth", nargs="+", metavar="TRUTH", help="OUT.truth.json of each bag, in the order processed")
+    p.add_argument("out", metavar="OUT", help="output directory of `grape-yield process`, or of `grape-yield detect` "
+                                              "with --boxes")
+    p.add_argument("truth", nargs="*", metavar="TRUTH", help="OUT.truth.json of each bag, in the order processed")
+    p.add_argument("--boxes", action="store_true",
+                   help="score OUT/detections.csv of `detect` against each image's YOLO label file "
+                        "(.../images/X.jpg -> .../labels/X.txt): precision, recall at --conf, AP50")
+    p.add_argument("--conf", type=float, default=0.25, help="--boxes: score threshold for precision and recall")
+    p.add_argument("--iou", type=float, default=0.5, help="--boxes: IoU a true positive needs")
     p.add_argument("--min-visible", type=float, default=0.3, help="count berries at least this visible in colour")
     p.add_argument("--json", metavar="FILE", help="write the scores here")
 
 
 def run(args) -> int:
     import json
+    from pathlib import Path
 
+    from ..errors import GrapeYieldError
     from ..evaluate import evaluate, summarise, FrameScore
+
+    if args.boxes:
+        from ..evaluate_boxes import evaluate_detections
+
+        r = evaluate_detections(Path(args.out) / "detections.csv", conf=args.conf, iou=args.iou)
+        print(f"{r['images']} images, {r['labels']} labelled berries: precision {r['precision']:.3f}, "
+              f"recall {r['recall']:.3f} at score >= {r['conf']}, AP50 {r['ap50']:.3f}")
+        if args.json:
+            Path(args.json).write_text(json.dumps(r, indent=2) + "\n")
+        return 0
+    if not args.truth:
+        raise GrapeYieldError("evaluate needs the TRUTH files of the bags (or --boxes for a detect output)")
 
     offset = 0
     results = []

@@ -16,6 +16,8 @@ def add_arguments(p):
     p.add_argument("--autoencoder", nargs="?", const="", metavar="ONNX",
                    help="switch the peak autoencoder on (autoencoder.enabled), with this model or the shipped one")
     p.add_argument("--no-autoencoder", action="store_true", help="switch the peak autoencoder off")
+    p.add_argument("--yolo-model", metavar="ONNX", help="YOLO model for --detector yolo (yolo.model_path; default: the "
+                                                        "shipped one)")
     p.add_argument("--no-mcap", action="store_true", help="do not write OUT/output.mcap")
     p.add_argument("--max-frames", type=int, default=0, metavar="N", help="stop after N frames (0: all)")
 
@@ -41,7 +43,12 @@ def run(args) -> int:
         params = params.replace(**{"autoencoder.enabled": True, "autoencoder.model_path": args.autoencoder})
     if args.no_autoencoder:
         params = params.replace(**{"autoencoder.enabled": False})
+    if args.yolo_model:
+        params = params.replace(**{"yolo.model_path": args.yolo_model})
     pipeline = Pipeline(params, detector=args.detector)
+    if pipeline.yolo is not None:
+        log.info("YOLO model: %s (input %d px, learnt berry size %.0f px)", pipeline.yolo.path, pipeline.yolo.imgsz,
+                 pipeline.yolo.berry_px)
     if pipeline.depth.autoencoder is not None:
         log.info("peak autoencoder: %s", pipeline.depth.autoencoder.path)
     else:
@@ -52,7 +59,8 @@ def run(args) -> int:
         total = min(total or args.max_frames, args.max_frames)
     config = {"detector": args.detector, "bags": [str(b) for b in args.bags],
               "calibration": args.calibration, "params": params.to_flat(),
-              "autoencoder": None if pipeline.depth.autoencoder is None else str(pipeline.depth.autoencoder.path)}
+              "autoencoder": None if pipeline.depth.autoencoder is None else str(pipeline.depth.autoencoder.path),
+              "yolo_model": None if pipeline.yolo is None else str(pipeline.yolo.path)}
     types = rosbags_types()
     writer = ResultWriter(args.out, config=config, versions={"grape_yield_ros": __version__},
                           mcap=not args.no_mcap)

@@ -333,10 +333,68 @@ class AutoencoderParams(StageParams):
                                   lo=1.0, hi=500.0, unit="mm")
 
 
+@dataclass(frozen=True)
+class YoloParams(StageParams):
+    SECTION: ClassVar[str] = "yolo"
+    model_path: str = param("", "ONNX YOLO berry/bunch model (from train-yolo); empty = the model shipped in "
+                                "grape_yield_ros/models/yolo_berries.onnx")
+    conf_threshold: float = param(0.25, "keep boxes whose class score is at least this", lo=0.0, hi=1.0)
+    iou_threshold: float = param(0.5, "class-aware NMS: drop a box overlapping a better one of its class by more "
+                                      "than this intersection over union", lo=0.0, hi=1.0)
+    max_detections: int = param(3000, "at most this many boxes per image", lo=1, hi=100000)
+    provider: str = param("auto", "onnxruntime execution provider: auto (CUDA where this onnxruntime has it, else "
+                                  "CPU), cpu or cuda", choices=("auto", "cpu", "cuda"))
+    threads: int = param(0, "onnxruntime intra-op threads; 0 = its default (one per core)", lo=0, hi=256)
+    tile_overlap: float = param(0.25, "overlap of neighbouring tiles, as a fraction of the tile (the model's input "
+                                      "size); more than the largest berry at that scale", lo=0.0, hi=0.9)
+    max_upscale: float = param(2.0, "the finest image scale looked at: small berries (a far Kinect frame) are "
+                                    "enlarged up to this factor to reach the size the model learnt", lo=1.0, hi=8.0)
+    near_depth_percentile: float = param(5.0, "process: the bunch of interest is the nearest thing in view; its front "
+                                              "is this percentile of the frame's valid depth", lo=0.0, hi=100.0)
+    depth_range_factor: float = param(1.5, "process: its berries lie up to this many times that depth, which sets "
+                                           "the finest image scale looked at (the smallest berry expected)",
+                                      lo=1.0, hi=10.0)
+    min_size_fraction: float = param(0.6, "the finest scale enlarges the smallest expected berry to at least this "
+                                          "fraction of the berry size the model learnt (its metadata)", lo=0.1, hi=2.0)
+
+
+@dataclass(frozen=True)
+class SnapParams(StageParams):
+    SECTION: ClassVar[str] = "snapping"
+    enabled: bool = param(True, "move each YOLO berry from its box centre to the depth peak it sits on (paper s.4.4); "
+                                "off: the depth under the box centre")
+    alpha: float = param(0.5, "gradient descent step: pixels per mm/px of depth gradient (paper eq. 5-8: 0.5)",
+                         lo=0.0, hi=10.0)
+    iterations: int = param(50, "gradient descent iterations (paper: 50)", lo=0, hi=1000)
+    max_travel_px: float = param(15.0, "a point that travels further than this (depth px), or further than half "
+                                       "its box, keeps its start: it walked off its berry (paper: 15 px)", lo=0.0, hi=200.0, unit="px")
+    min_box_radius_mm: float = param(2.0, "a YOLO berry whose box, at the depth it lands on, is a berry smaller "
+                                          "than this radius is no berry (netting, a bud); half-hidden berries have "
+                                          "small boxes, so keep it low", lo=0.0, hi=100.0, unit="mm")
+    min_depth_fill: float = param(0.3, "a YOLO berry needs registered valid depth at this fraction of a 7x7 grid over "
+                                       "the inner 60 % of its box (a berry is an opaque solid; netting against the sky, "
+                                       "a gap between leaves are not)", lo=0.0, hi=1.0)
+    max_box_radius_mm: float = param(16.0, "... or larger than this radius (a leaf, a far bunch seen as one berry)",
+                                     lo=0.0, hi=1000.0, unit="mm")
+
+
+@dataclass(frozen=True)
+class FusionParams(StageParams):
+    SECTION: ClassVar[str] = "fusion"
+    merge_radii: float = param(0.6, "--detector fused/yolo: snapped YOLO berries closer than this many berry "
+                                    "radii (3D) converged on one berry and are merged", lo=0.0, hi=10.0)
+    claim_radii: float = param(1.0, "--detector fused: a YOLO berry and a depth berry within this many radii "
+                                    "(3D) are one berry (source fused)", lo=0.0, hi=10.0)
+    knn_k: int = param(3, "--detector fused: drop berries whose k nearest neighbours are far (isolated false "
+                          "berries); 0 = off", lo=0, hi=50)
+    knn_max_radii: float = param(8.0, "--detector fused: ... further than this many radii (their median)",
+                                 lo=0.0, hi=1000.0)
+
+
 #: Every stage section, in pipeline order. Later stages append theirs here.
 SECTIONS: tuple[type[StageParams], ...] = (
-    IngestParams, RegistrationParams, DepthFilterParams, PeakParams, EdgeParams, AutoencoderParams, BerryParams,
-    YieldParams,
+    IngestParams, RegistrationParams, DepthFilterParams, PeakParams, EdgeParams, AutoencoderParams, YoloParams,
+    SnapParams, FusionParams, BerryParams, YieldParams,
 )
 
 

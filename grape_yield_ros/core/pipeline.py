@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .berries import Berries, YieldFigures, yield_figures
+from .fusion import fuse, merge_converged, snapped_yolo_berries
 from .depth_berries import DepthBerryDetector, DepthPeaks, berries_from_peaks
 from .params import PipelineParams
 from .registration import Registration
@@ -32,6 +33,8 @@ class FrameResult:
     figures: YieldFigures
     cloud: tuple[np.ndarray, np.ndarray] | None = None
     timings_ms: dict = field(default_factory=dict)
+    #: the YOLO boxes (full-resolution colour pixels) where the detector ran, else None
+    detections: object = None
 
 
 def cloud_reduction(frame: Frame, configured: int) -> int:
@@ -76,13 +79,26 @@ class RegistrationCache:
         return hit[2]
 
 
+def expected_min_berry_px(depth_m: np.ndarray, calib: Calibration, params: PipelineParams) -> float | None:
+    """The smallest berry of the bunch of interest to expect in the full-resolution colour image, px:
+    a berry of the prior radius at ``yolo.depth_range_factor`` times the near surface (the
+    ``yolo.near_depth_percentile`` of the valid depth). None where the frame has no valid depth."""
+    d = depth_m[np.isfinite(depth_m) & (depth_m > 0)]
+    if d.size == 0:
+        return None
+    z = float(np.percentile(d, params.yolo.near_depth_percentile)) * params.yolo.depth_range_factor
+    f = 0.5 * (calib.color.fx + calib.color.fy)
+    return 2.0 * params.berry.prior_radius_mm * 1e-3 * f / z
+
+
 class Pipeline:
     """Runs the enabled stages on frames.
 
-    ``detector``: ``"peaks"`` (depth only) is what exists today; ``"yolo"`` and
-    ``"fused"`` need the YOLO stage and are refused until it exists.
-    The autoencoder follows ``params.autoencoder`` (``enabled``, ``model_path``).
-    ``cloud``: also build the coloured cloud.
+    ``detector``: ``"peaks"`` (depth only), ``"yolo"`` (YOLO berries in the colour image, each
+    snapped to the depth peak it sits on) or ``"fused"`` (those and the depth berries as one
+    set, :mod:`.fusion`).
+    The autoencoder follows ``params.autoencoder`` (``enabled``, ``model_path``), the YOLO
+    model ``params.yolo``. ``cloud``: also build the coloured cloud.
     """
 
     def __init__(self, params: PipelineParams | None = None, detector: str = "peaks",
@@ -91,12 +107,13 @@ class Pipeline:
 
         if detector not in DETECTORS:
             raise GrapeYieldError(f"detector {detector!r} is not one of {DETECTORS}")
-        if detector != "peaks":
-            raise GrapeYieldError(f"detector {detector!r} needs the YOLO stage, which this version does not "
-                                  f"have yet; use --detector peaks")
         self.params = params or PipelineParams.defaults()
         self.detector = detector
         self.depth = DepthBerryDetector(self.params)
+        self.yolo = None
+        if detector in ("yolo", "fused"):
+            from .yolo import YoloDetector
+            self.yolo = YoloDetector(self.params.yolo)
         self.cloud = cloud
         self._registrations = RegistrationCache()
 
@@ -104,10 +121,39 @@ class Pipeline:
         """The (cached) Registration for a calibration."""
         return self._registrations.get(calib, self.params.registration)
 
+    def detect_colour(self, frame: Frame, depth_m: np.ndarray):
+        """YOLO on the frame's colour image over the scales its depth calls for; boxes in
+        full-resolution colour pixels."""
+        calib = frame.calibration
+        W, H = calib.color.width, calib.color.height
+        scales = self.yolo.pyramid_scales(W, H, expected_min_berry_px(depth_m, calib, self.params))
+        # decode once, at the finest scale's reduction where libjpeg can (1/2, 1/4, 1/8)
+        red = max([r for r in (1, 2, 4, 8) if 1.0 / r >= scales[0] - 1e-9] or [1])
+        img = frame.color_image(red)
+        det = self.yolo.detect_pyramid(img, scales=[s * red for s in scales])
+        det.xyxy = det.xyxy * np.array([W / img.shape[1], H / img.shape[0]] * 2)
+        return det
+
     def process(self, frame: Frame) -> FrameResult:
         t0 = time.perf_counter()
         peaks = self.depth.detect(frame)
-        berries = berries_from_peaks(peaks, self.params.berry.prior_radius_mm / 1000.0)
+        R = self.params.berry.prior_radius_mm / 1000.0
+        extra, det = {}, None
+        if self.yolo is not None and (frame.color is not None or frame.color_compressed is not None):
+            ty = time.perf_counter()
+            det = self.detect_colour(frame, peaks.filtered_depth)
+            berries, _ = snapped_yolo_berries(det, peaks, self.registration(frame.calibration), R,
+                                              self.params.snapping)
+            berries = merge_converged(berries, R, self.params.fusion)
+            extra = {"yolo": 1e3 * (time.perf_counter() - ty)}
+            if self.detector == "fused":
+                berries = fuse(berries, berries_from_peaks(peaks, R), R, self.params.fusion)
+        elif self.detector == "fused":
+            berries = berries_from_peaks(peaks, R)   # a depth frame without colour: the depth berries
+        elif self.yolo is not None:
+            berries = Berries()        # a depth frame without colour: nothing for YOLO to see
+        else:
+            berries = berries_from_peaks(peaks, R)
         figures = yield_figures(berries, self.params.sections["yield"].berry_density_g_per_ml)
         t1 = time.perf_counter()
         cloud = None
@@ -115,5 +161,5 @@ class Pipeline:
             cloud = frame_cloud(frame, peaks.filtered_depth, self.registration(frame.calibration),
                                 self.params.registration.cloud_color_reduction)
         t2 = time.perf_counter()
-        timings = {**peaks.timings_ms, "depth_stage": 1e3 * (t1 - t0), "cloud": 1e3 * (t2 - t1)}
-        return FrameResult(frame, peaks, berries, figures, cloud, timings)
+        timings = {**peaks.timings_ms, **extra, "depth_stage": 1e3 * (t1 - t0), "cloud": 1e3 * (t2 - t1)}
+        return FrameResult(frame, peaks, berries, figures, cloud, timings, det)

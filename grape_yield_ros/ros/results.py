@@ -17,6 +17,7 @@ T_CLOUD = "sensor_msgs/msg/PointCloud2"
 T_MARKERS = "visualization_msgs/msg/MarkerArray"
 T_BERRIES = "grape_yield_msgs/msg/BerryArray"
 T_YIELD = "grape_yield_msgs/msg/YieldEstimate"
+T_DETECTIONS = "grape_yield_msgs/msg/BerryDetectionArray"
 
 TOPIC_FILTERED = "/grape/depth/filtered"
 TOPIC_POINTS = "/grape/points"
@@ -67,6 +68,22 @@ def berries_msg(types, berries: Berries, stamp_ns: int, frame_id: str):
     return t.new(T_BERRIES, header=cv.make_header(t, stamp_ns, frame_id), berries=items)
 
 
+def detections_msg(types, det, width: int, height: int, stamp_ns: int, frame_id: str):
+    """``/grape/detections``: grape_yield_msgs/BerryDetectionArray, boxes in full-resolution colour
+    pixels (centre and size), class BERRY or BUNCH; the colour image's stamp and frame."""
+    t = types
+    code = {"berry": 0, "bunch": 1}
+    items = []
+    for (x0, y0, x1, y1), c, s in zip(det.xyxy, det.cls, det.score):
+        name = det.names[int(c)]
+        if name not in code:
+            continue
+        items.append(t.new("grape_yield_msgs/msg/BerryDetection", u=float((x0 + x1) / 2), v=float((y0 + y1) / 2),
+                           width=float(x1 - x0), height=float(y1 - y0), score=float(s), class_id=code[name]))
+    return t.new(T_DETECTIONS, header=cv.make_header(t, stamp_ns, frame_id), image_width=int(width),
+                 image_height=int(height), detections=items)
+
+
 def yield_msg(types, frame_index: int, figures: YieldFigures, stamp_ns: int, frame_id: str):
     """``/grape/yield``: grape_yield_msgs/YieldEstimate (SI: m, m^3, kg)."""
     return types.new(
@@ -86,6 +103,11 @@ def result_messages(types, result) -> list[tuple[str, str, object]]:
     if result.cloud is not None:
         out.append((TOPIC_POINTS, T_CLOUD, cloud_msg(types, result.cloud[0], result.cloud[1], stamp, fid)))
     out.append((TOPIC_PEAKS, T_CLOUD, peaks_msg(types, result.peaks, stamp, fid)))
+    if getattr(result, "detections", None) is not None:
+        cam = f.calibration.color
+        out.append((TOPIC_DETECTIONS, T_DETECTIONS, detections_msg(
+            types, result.detections, cam.width, cam.height,
+            f.color_stamp_ns if f.color_stamp_ns is not None else stamp, f.color_frame_id or fid)))
     out.append((TOPIC_BERRIES, T_BERRIES, berries_msg(types, result.berries, stamp, fid)))
     out.append((TOPIC_MARKERS, T_MARKERS, cv.berries_to_markers(types, result.berries.centres_m,
                                                                 result.berries.radius_m, stamp_ns=stamp,

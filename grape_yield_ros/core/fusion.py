@@ -1,0 +1,238 @@
+"""YOLO berries onto the depth (paper s.4.4), and YOLO + depth berries as one set (its future work).
+
+**Snapping.** A YOLO box centre (colour image) is mapped to the depth image by the reverse
+registration; the berry's apex is the nearest point of its surface, a peak of the ToF depth
+(the scattering inside the berry adds to that). From there, gradient descent on the
+confidence-filtered depth after its 5x5 mean (``peaks.smooth_px``), in millimetres per pixel
+by central differences, ``p <- p - alpha * grad D(p)`` (eq. 5-8: alpha 0.5, 50 iterations),
+all boxes at once; a point whose travel exceeds ``max_travel_px`` (15 px), or half its box
+(a berry's apex lies inside its own box), keeps its start (it has walked off its berry, onto
+the one in front). The snapped pixel's depth, back-projected and pushed back one
+berry radius along its ray (eq. 9-10), is the berry's centre. A box whose size at that depth is
+no berry's (``snapping.min_box_radius_mm`` .. ``max_box_radius_mm``), or whose inner part
+has registered depth at less than ``snapping.min_depth_fill`` of its points
+(:func:`depth_fill`: a berry is an opaque solid; netting against the sky is not), is dropped.
+
+**Fusion** (``--detector fused``):
+
+1. snapped YOLO berries whose centres lie within ``fusion.merge_radii`` berry radii of one
+   another converged on one berry: merged (the best score stays);
+2. each YOLO berry claims the nearest depth berry within ``fusion.claim_radii`` radii (3D):
+   such pairs are one berry, ``source`` ``fused``, at the depth stage's sphere centre;
+3. depth berries no YOLO berry claims are added (``source`` ``peak``), YOLO berries that claim
+   none stay (``source`` ``yolo``);
+4. a berry whose ``fusion.knn_k`` nearest neighbours lie further than ``fusion.knn_max_radii``
+   radii (their median) is isolated (a berry does not grow alone): dropped.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .berries import Berries, centres_from_surface_points
+from .params import FusionParams, SnapParams
+from .registration import Registration, backproject
+
+
+def _bilinear(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear samples of ``img`` (H, W) at float pixel positions; NaN outside or where any of
+    the four neighbours is NaN."""
+    h, w = img.shape
+    x0, y0 = np.floor(x).astype(np.int64), np.floor(y).astype(np.int64)
+    inside = (x0 >= 0) & (y0 >= 0) & (x0 < w - 1) & (y0 < h - 1)
+    out = np.full(x.shape, np.nan)
+    if not np.any(inside):
+        return out
+    xi, yi = x0[inside], y0[inside]
+    fx, fy = x[inside] - xi, y[inside] - yi
+    a, b = img[yi, xi], img[yi, xi + 1]
+    c, d = img[yi + 1, xi], img[yi + 1, xi + 1]
+    out[inside] = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
+    return out
+
+
+def snap(uv_depth: np.ndarray, smoothed_depth_m: np.ndarray, params: SnapParams,
+         max_travel_px: np.ndarray | float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Gradient descent of depth pixels (N, 2) float onto the nearest depth peak.
+
+    ``smoothed_depth_m`` (H, W) metres, NaN invalid. ``max_travel_px``: per point (N,) or one
+    limit, default ``params.max_travel_px``. Returns (snapped (N, 2) float64, moved (N,) bool:
+    False where the point kept its start: travel beyond the limit, or no valid depth around it)."""
+    p0 = np.asarray(uv_depth, dtype=np.float64).reshape(-1, 2)
+    limit = params.max_travel_px if max_travel_px is None else np.asarray(max_travel_px, dtype=np.float64)
+    p = p0.copy()
+    d_mm = np.asarray(smoothed_depth_m, dtype=np.float64) * 1000.0
+    active = np.all(np.isfinite(p), axis=1)
+    for _ in range(int(params.iterations)):
+        if not np.any(active):
+            break
+        x, y = p[active, 0], p[active, 1]
+        gx = 0.5 * (_bilinear(d_mm, x + 1, y) - _bilinear(d_mm, x - 1, y))
+        gy = 0.5 * (_bilinear(d_mm, x, y + 1) - _bilinear(d_mm, x, y - 1))
+        ok = np.isfinite(gx) & np.isfinite(gy)
+        idx = np.flatnonzero(active)
+        step = np.column_stack([gx, gy]) * params.alpha
+        p[idx[ok]] -= step[ok]
+        active[idx[~ok]] = False            # at a hole or edge: stop where it is
+    travel = np.linalg.norm(p - p0, axis=1)
+    within = np.isfinite(travel) & (travel <= limit)
+    moved = within & (travel > 0)
+    out = np.where(within[:, None], p, p0)
+    return out, moved
+
+
+def depth_fill(centres: np.ndarray, sizes: np.ndarray, depth_m: np.ndarray, reg: Registration,
+               extent: float = 0.3, n: int = 7) -> np.ndarray:
+    """(N,) fraction of an ``n`` x ``n`` grid over each box's inner part (+-``extent`` of its size
+    about the centre; colour pixels) that lands on a cell holding registered valid depth, on a
+    grid of cells one depth pixel's footprint in the colour image. A berry is an opaque solid:
+    its box is filled; netting against the sky, or a gap between leaves, is mostly empty."""
+    if len(centres) == 0:
+        return np.zeros(0)
+    cam_c, cam_d = reg.calib.color, reg._depth_camera(depth_m.shape)
+    s = min(1.0, float(np.sqrt(cam_d.fx * cam_d.fy / (cam_c.fx * cam_c.fy))))
+    gw, gh = max(1, int(round(cam_c.width * s))), max(1, int(round(cam_c.height * s)))
+    uv = reg.depth_to_color(depth_m).reshape(-1, 2)
+    ok = np.all(np.isfinite(uv), axis=1)
+    u, v = np.floor(uv[ok, 0] * s).astype(np.int64), np.floor(uv[ok, 1] * s).astype(np.int64)
+    ins = (u >= 0) & (u < gw) & (v >= 0) & (v < gh)
+    cells = np.zeros((gh, gw), bool)
+    cells[v[ins], u[ins]] = True
+    g = np.linspace(-extent, extent, n)
+    gx, gy = np.meshgrid(g, g)
+    q = (centres[:, None, :] + np.column_stack([gx.ravel(), gy.ravel()])[None] * sizes[:, None, :]) * s
+    qi = np.floor(q).astype(np.int64)
+    inside = (qi[..., 0] >= 0) & (qi[..., 0] < gw) & (qi[..., 1] >= 0) & (qi[..., 1] < gh)
+    qi = np.clip(qi, 0, [gw - 1, gh - 1])
+    return (cells[qi[..., 1], qi[..., 0]] & inside).mean(axis=1)
+
+
+def snapped_yolo_berries(det, peaks, reg: Registration, prior_radius_m: float, params: SnapParams
+                         ) -> tuple[Berries, int]:
+    """YOLO ``berry`` boxes -> berry spheres on the depth: box centre -> depth pixel (reverse
+    mapping; where none, the nearest valid depth pixel in the box's inner half) -> snapped to its
+    peak -> 3D surface point -> centre one prior radius behind (eq. 9-10). Source ``yolo``,
+    score the box's. Returns (berries, boxes left out: no depth, or no berry's size there)."""
+    b = det.of_class("berry")
+    n = len(b)
+    if n == 0:
+        return Berries(), 0
+    depth = peaks.filtered_depth
+    c = b.centres
+    duv = reg.color_to_depth(c, depth)
+    filled = depth_fill(c, b.sizes, depth, reg) >= params.min_depth_fill
+    miss = ~np.all(np.isfinite(duv), axis=1) & filled
+    if np.any(miss):
+        # no registered depth right at the centre: the valid point of a 5x5 grid over the box's
+        # inner half nearest the centre
+        g = np.linspace(-0.25, 0.25, 5)
+        gx, gy = np.meshgrid(g, g)
+        order = np.argsort((gx ** 2 + gy ** 2).ravel(), kind="stable")
+        offs = np.column_stack([gx.ravel(), gy.ravel()])[order]
+        idx = np.flatnonzero(miss)
+        q = (c[idx, None, :] + offs[None, :, :] * b.sizes[idx, None, :]).reshape(-1, 2)
+        got = reg.color_to_depth(q, depth).reshape(len(idx), len(offs), 2)
+        ok = np.all(np.isfinite(got), axis=2)
+        first = np.argmax(ok, axis=1)
+        has = ok[np.arange(len(idx)), first]
+        duv[idx[has]] = got[np.arange(len(idx))[has], first[has]]
+    duv[~filled] = np.nan
+    fin = np.all(np.isfinite(duv), axis=1)
+    sm = peaks.smoothed_depth
+    if params.enabled:
+        # the apex of a berry lies inside its own box: never travel further than the box's half
+        # size (in depth pixels), nor the paper's 15 px
+        cam_d, cam_c = reg._depth_camera(depth.shape), reg.calib.color
+        half = 0.5 * np.min(b.sizes[fin], axis=1) * np.sqrt(cam_d.fx * cam_d.fy / (cam_c.fx * cam_c.fy))
+        duv[fin], _ = snap(duv[fin], sm, params, np.minimum(params.max_travel_px, half))
+    z = _bilinear(sm.astype(np.float64), duv[fin, 0], duv[fin, 1])
+    # where the bilinear sample straddles a hole: the nearest pixel's own depth
+    ui = np.clip(np.round(duv[fin, 0]).astype(np.int64), 0, depth.shape[1] - 1)
+    vi = np.clip(np.round(duv[fin, 1]).astype(np.int64), 0, depth.shape[0] - 1)
+    z = np.where(np.isfinite(z), z, depth[vi, ui])
+    good = np.isfinite(z) & (z > 0)
+    keep = np.flatnonzero(fin)[good]
+    cam = reg._depth_camera(depth.shape)
+    pts = backproject(duv[keep, 0], duv[keep, 1], z[good], cam, reg.params.apply_distortion)
+    # the box's size at that depth must be a berry's: r = half the box side * z / f (colour camera)
+    zc = (pts @ reg.calib.R.T + reg.calib.T)[:, 2]
+    f_c = 0.5 * (reg.calib.color.fx + reg.calib.color.fy)
+    r_mm = 0.5 * np.sqrt(np.prod(b.sizes[keep], axis=1)) * zc / f_c * 1000.0
+    size_ok = (r_mm >= params.min_box_radius_mm) & (r_mm <= params.max_box_radius_mm)
+    keep, pts = keep[size_ok], pts[size_ok]
+    centres = centres_from_surface_points(pts, prior_radius_m)
+    return Berries(centres, np.full(len(keep), prior_radius_m), c[keep], b.score[keep], "yolo"), int(n - len(keep))
+
+
+def _merge_close(centres: np.ndarray, score: np.ndarray, dist: float) -> np.ndarray:
+    """Indices kept after merging points within ``dist`` of a better-scored kept one (greedy)."""
+    order = np.argsort(-score, kind="stable")
+    kept: list[int] = []
+    for i in order:
+        if not kept or np.min(np.linalg.norm(centres[kept] - centres[i], axis=1)) > dist:
+            kept.append(int(i))
+    return np.array(sorted(kept), dtype=np.int64)
+
+
+def isolated(centres: np.ndarray, k: int, max_dist: float) -> np.ndarray:
+    """(N,) bool: the median distance to the ``k`` nearest other centres exceeds ``max_dist``
+    (the median, so that one far neighbour in a small set does not isolate the rest; all False
+    with k = 0 or fewer than k + 1 centres)."""
+    n = len(centres)
+    if k <= 0 or n <= k:
+        return np.zeros(n, bool)
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(centres).query(centres, k=k + 1)
+    return np.median(d[:, 1:], axis=1) > max_dist
+
+
+def merge_converged(yolo: Berries, prior_radius_m: float, params: FusionParams) -> Berries:
+    """Step 1: snapped YOLO berries within ``merge_radii`` radii of a better-scored one are merged."""
+    if len(yolo) < 2:
+        return yolo
+    return _take(yolo, _merge_close(yolo.centres_m, yolo.score, params.merge_radii * prior_radius_m))
+
+
+def fuse(yolo: Berries, depth: Berries, prior_radius_m: float, params: FusionParams) -> Berries:
+    """One berry set from snapped, merged YOLO berries (:func:`merge_converged`) and depth berries
+    (module docstring, steps 2-4)."""
+    R = prior_radius_m
+    ny, nd = len(yolo), len(depth)
+    claimed_by = np.full(nd, -1)
+    pair_of = np.full(ny, -1)
+    if ny and nd:
+        dist = np.linalg.norm(yolo.centres_m[:, None, :] - depth.centres_m[None, :, :], axis=2)
+        for flat in np.argsort(dist, axis=None, kind="stable"):
+            i, j = divmod(int(flat), nd)
+            if dist[i, j] > params.claim_radii * R:
+                break
+            if pair_of[i] < 0 and claimed_by[j] < 0:
+                pair_of[i], claimed_by[j] = j, i
+    both = pair_of >= 0
+    parts = []
+    if np.any(both):
+        j = pair_of[both]
+        parts.append(Berries(depth.centres_m[j], depth.radius_m[j], depth.uv_color[j], yolo.score[both], "fused"))
+    if np.any(~both):
+        parts.append(_take(yolo, np.flatnonzero(~both)))
+    if np.any(claimed_by < 0):
+        parts.append(_take(depth, np.flatnonzero(claimed_by < 0)))
+    out = concat(parts)
+    if len(out) and params.knn_k > 0:
+        out = _take(out, np.flatnonzero(~isolated(out.centres_m, params.knn_k, params.knn_max_radii * R)))
+    return out
+
+
+def _take(b: Berries, idx) -> Berries:
+    return Berries(b.centres_m[idx], b.radius_m[idx], b.uv_color[idx], b.score[idx], b.source[idx],
+                   b.radius_rgb_m[idx])
+
+
+def concat(parts: list[Berries]) -> Berries:
+    parts = [p for p in parts if len(p)]
+    if not parts:
+        return Berries()
+    return Berries(np.concatenate([p.centres_m for p in parts]), np.concatenate([p.radius_m for p in parts]),
+                   np.concatenate([p.uv_color for p in parts]), np.concatenate([p.score for p in parts]),
+                   np.concatenate([p.source for p in parts]), np.concatenate([p.radius_rgb_m for p in parts]))

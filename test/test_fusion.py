@@ -1,0 +1,72 @@
+"""Snapping YOLO berries to depth peaks (paper s.4.4) and fusing them with the depth berries."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from grape_yield_ros.core.berries import Berries
+from grape_yield_ros.core.fusion import fuse, isolated, merge_converged, snap
+from grape_yield_ros.core.params import FusionParams, SnapParams
+
+
+def _berry_depth(h=120, w=160, centres=((50.0, 40.0),), r_px=12.0, z=0.30, r_m=0.007):
+    """A flat wall at z + 2 cm with spherical caps of radius r_m (r_px in the image) in front."""
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    d = np.full((h, w), z + 0.02)
+    for cx, cy in centres:
+        rho = np.hypot(xx - cx, yy - cy) / r_px
+        cap = z + r_m * (1 - np.sqrt(np.clip(1 - rho ** 2, 0, 1)))
+        d = np.where(rho < 1, np.minimum(d, cap), d)
+    return d.astype(np.float32)
+
+
+def test_snap_climbs_to_the_apex_and_refuses_long_walks():
+    d = _berry_depth()
+    start = np.array([[55.0, 44.0], [44.0, 36.0], [130.0, 100.0], [np.nan, np.nan]])
+    out, moved = snap(start, d, SnapParams())
+    # the paper's fixed step (0.5 px per mm/px) is slow near a geometric apex (the ToF scattering
+    # peak is sharper): 50 iterations leave under a third of the start's offset
+    err0 = np.linalg.norm(start[:2] - [50, 40], axis=1)
+    err = np.linalg.norm(out[:2] - [50, 40], axis=1)
+    assert np.all(err < 0.35 * err0)
+    out200, _ = snap(start[:2], d, SnapParams(iterations=200))
+    np.testing.assert_allclose(out200, [[50, 40], [50, 40]], atol=0.3)
+    assert moved.tolist() == [True, True, False, False]            # the wall is flat; NaN stays NaN
+    np.testing.assert_array_equal(out[2], start[2])
+    # a short travel limit: the point keeps its start
+    out, moved = snap(start[:1], d, SnapParams(max_travel_px=2.0))
+    np.testing.assert_array_equal(out[0], start[0])
+    assert not moved[0]
+
+
+def test_snap_stops_at_holes():
+    d = _berry_depth()
+    d[:, 58:] = np.nan                                              # the berry's right side unseen
+    out, _ = snap(np.array([[54.0, 40.0]]), d, SnapParams())
+    assert np.all(np.isfinite(out)) and abs(out[0, 0] - 50) < 4
+
+
+def _b(centres, source, score=1.0):
+    c = np.asarray(centres, float).reshape(-1, 3)
+    return Berries(c, 0.007, np.zeros((len(c), 2)), score, source)
+
+
+def test_merge_and_fuse():
+    R = 0.007
+    # two YOLO boxes that converged on one berry, one more berry, a depth berry under each of the two
+    yolo = _b([[0, 0, 0.3], [0.002, 0, 0.3], [0.014, 0, 0.3]], "yolo", score=np.array([0.9, 0.5, 0.8]))
+    yolo = merge_converged(yolo, R, FusionParams())
+    assert len(yolo) == 2 and yolo.score.tolist() == [0.9, 0.8]
+    depth = _b([[0.001, 0.001, 0.301], [0.015, 0, 0.3], [0, 0.014, 0.3], [0.5, 0.5, 0.3]], "peak")
+    out = fuse(yolo, depth, R, FusionParams())
+    assert sorted(out.source.tolist()) == ["fused", "fused", "peak"]   # the far depth berry is isolated
+    f = out.source == "fused"
+    np.testing.assert_allclose(np.sort(out.centres_m[f][:, 0]), [0.001, 0.015])   # at the depth centres
+    assert len(fuse(Berries(), depth, R, FusionParams(knn_k=0))) == 4
+    assert len(fuse(yolo, Berries(), R, FusionParams(knn_k=0))) == 2
+
+
+def test_isolated():
+    c = np.array([[0, 0, 0], [0.01, 0, 0], [0, 0.01, 0], [0.01, 0.01, 0], [1, 1, 1]], float)
+    assert isolated(c, 2, 0.05).tolist() == [False] * 4 + [True]
+    assert not isolated(c[:2], 3, 0.05).any()
