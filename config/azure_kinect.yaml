@@ -94,6 +94,7 @@
     fusion:
       merge_radii: 0.6
       claim_radii: 1.0
+      support_radii: 4.0
       knn_k: 3
       knn_max_radii: 8.0
     berry:

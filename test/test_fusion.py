@@ -63,7 +63,24 @@ def test_merge_and_fuse():
     f = out.source == "fused"
     np.testing.assert_allclose(np.sort(out.centres_m[f][:, 0]), [0.001, 0.015])   # at the depth centres
     assert len(fuse(Berries(), depth, R, FusionParams(knn_k=0))) == 4
-    assert len(fuse(yolo, Berries(), R, FusionParams(knn_k=0))) == 2
+    # boxes no depth berry confirms: kept only in a bunch (near a depth berry, or among boxes that
+    # spread over a surface); with the support test off, all kept
+    assert len(fuse(yolo, Berries(), R, FusionParams(knn_k=0))) == 0
+    assert len(fuse(yolo, Berries(), R, FusionParams(knn_k=0, support_radii=0))) == 2
+
+
+def test_boxes_in_a_row_along_a_cane_are_no_bunch():
+    from grape_yield_ros.core.fusion import in_a_patch
+
+    R = 0.007
+    row = np.array([[0.01 * i, 0.0005 * (i % 2), 0.6] for i in range(12)])           # one axis
+    patch = np.array([[0.012 * i, 0.012 * j, 0.6 + 0.002 * i] for i in range(4) for j in range(4)])
+    assert not in_a_patch(row, np.arange(12), 3 * R).any()
+    inner = in_a_patch(patch, np.arange(16), 3 * R)
+    assert inner.sum() >= 12
+    yolo = _b(np.vstack([row + [1, 0, 0], patch]), "yolo")
+    out = fuse(yolo, Berries(), R, FusionParams(knn_k=0))
+    assert len(out) >= 12 and np.all(out.centres_m[:, 0] < 0.5)                     # the patch only
 
 
 def test_isolated():

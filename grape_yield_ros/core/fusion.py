@@ -19,8 +19,10 @@ has registered depth at less than ``snapping.min_depth_fill`` of its points
    another converged on one berry: merged (the best score stays);
 2. each YOLO berry claims the nearest depth berry within ``fusion.claim_radii`` radii (3D):
    such pairs are one berry, ``source`` ``fused``, at the depth stage's sphere centre;
-3. depth berries no YOLO berry claims are added (``source`` ``peak``), YOLO berries that claim
-   none stay (``source`` ``yolo``);
+3. depth berries no YOLO berry claims are added (``source`` ``peak``); YOLO berries that claim
+   none stay (``source`` ``yolo``) where a depth berry lies within ``fusion.support_radii``
+   radii, or where other boxes around it spread over a surface (:func:`in_a_patch`): a berry
+   grows in a bunch, and a row of boxes along a cane has neither;
 4. a berry whose ``fusion.knn_k`` nearest neighbours lie further than ``fusion.knn_max_radii``
    radii (their median) is isolated (a berry does not grow alone): dropped.
 """
@@ -174,6 +176,26 @@ def _merge_close(centres: np.ndarray, score: np.ndarray, dist: float) -> np.ndar
     return np.array(sorted(kept), dtype=np.int64)
 
 
+def in_a_patch(centres: np.ndarray, which: np.ndarray, radius: float, min_neighbours: int = 3,
+               min_spread: float = 0.15) -> np.ndarray:
+    """(len(which),) bool: centre ``which[i]`` has at least ``min_neighbours`` others within
+    ``radius`` and they spread over a surface (the second principal axis of their offsets is at
+    least ``min_spread`` of the first, in std), as the berries of a bunch do; a row of boxes
+    along a cane or a wire has one axis only."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(centres)
+    out = np.zeros(len(which), bool)
+    for k, i in enumerate(which):
+        nb = [j for j in tree.query_ball_point(centres[i], radius) if j != i]
+        if len(nb) < min_neighbours:
+            continue
+        off = centres[nb] - centres[nb].mean(axis=0)
+        sv = np.linalg.svd(off, compute_uv=False)
+        out[k] = sv[1] >= min_spread * sv[0]
+    return out
+
+
 def isolated(centres: np.ndarray, k: int, max_dist: float) -> np.ndarray:
     """(N,) bool: the median distance to the ``k`` nearest other centres exceeds ``max_dist``
     (the median, so that one far neighbour in a small set does not isolate the rest; all False
@@ -214,8 +236,21 @@ def fuse(yolo: Berries, depth: Berries, prior_radius_m: float, params: FusionPar
     if np.any(both):
         j = pair_of[both]
         parts.append(Berries(depth.centres_m[j], depth.radius_m[j], depth.uv_color[j], yolo.score[both], "fused"))
-    if np.any(~both):
-        parts.append(_take(yolo, np.flatnonzero(~both)))
+    alone = np.flatnonzero(~both)
+    if len(alone) and params.support_radii > 0:
+        # a berry grows in a bunch: a box no depth berry confirms is kept only near one that is
+        anchors = depth.centres_m if nd else np.zeros((0, 3))
+        if len(anchors):
+            from scipy.spatial import cKDTree
+
+            dmin, _ = cKDTree(anchors).query(yolo.centres_m[alone], k=1)
+            near = dmin <= params.support_radii * R
+        else:
+            near = np.zeros(len(alone), bool)
+        # or a bunch of boxes around it: neighbours spread over a surface, not in a row (a cane)
+        alone = alone[near | in_a_patch(yolo.centres_m, alone, 3.0 * R)]
+    if len(alone):
+        parts.append(_take(yolo, alone))
     if np.any(claimed_by < 0):
         parts.append(_take(depth, np.flatnonzero(claimed_by < 0)))
     out = concat(parts)

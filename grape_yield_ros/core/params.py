@@ -385,6 +385,9 @@ class FusionParams(StageParams):
                                     "radii (3D) converged on one berry and are merged", lo=0.0, hi=10.0)
     claim_radii: float = param(1.0, "--detector fused: a YOLO berry and a depth berry within this many radii "
                                     "(3D) are one berry (source fused)", lo=0.0, hi=10.0)
+    support_radii: float = param(4.0, "--detector fused: a YOLO berry that no depth berry confirms is kept only "
+                                      "where a depth berry lies within this many radii (it is in a bunch); 0 = "
+                                      "keep them all", lo=0.0, hi=1000.0)
     knn_k: int = param(3, "--detector fused: drop berries whose k nearest neighbours are far (isolated false "
                           "berries); 0 = off", lo=0, hi=50)
     knn_max_radii: float = param(8.0, "--detector fused: ... further than this many radii (their median)",

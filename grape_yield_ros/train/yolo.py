@@ -242,7 +242,8 @@ def train_yolo(data_dir, output, options: YoloTrainOptions = YoloTrainOptions(),
                         device=options.device, workers=options.workers, seed=options.seed,
                         time=options.hours or None, patience=options.patience, fraction=options.fraction,
                         close_mosaic=options.close_mosaic, cache="ram" if options.cache else False,
-                        pretrained=False, amp=False, plots=False, project=str(work / "runs"), name="train",
+                        # from a yaml: from scratch; from one of our checkpoints: its weights
+                        pretrained=not str(options.model).endswith((".yaml", ".yml")), amp=False, plots=False, project=str(work / "runs"), name="train",
                         exist_ok=True, verbose=False)
             trainer = model.trainer
             best = Path(trainer.best) if Path(trainer.best).is_file() else Path(trainer.last)
