@@ -9,8 +9,8 @@ PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.grape-yield-setup
 SAMPLE ?= bags/note10_field.mcap
 DEMO_OUT ?= out/demo
-# depth peaks only until the YOLO stage exists (then: fused, the default of `process`)
-DETECTOR ?= peaks
+# fused (the default of `process`): YOLO berries snapped to depth, plus the depth berries
+DETECTOR ?= fused
 PYTEST_ARGS ?=
 
 SETUP_INPUTS := setup.py setup.cfg package.xml constraints.txt requirements-ros.txt tools/build_interfaces.py \

@@ -15,7 +15,7 @@ setup(
     name=package_name,
     version="0.1.0",
     packages=find_packages(include=["grape_yield_ros", "grape_yield_ros.*"]),
-    package_data={"grape_yield_ros": ["models/*.onnx", "config/*.yaml", "config/*.xml"]},
+    package_data={"grape_yield_ros": ["models/*.onnx", "models/*.pt", "config/*.yaml", "config/*.xml"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
