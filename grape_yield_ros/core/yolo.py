@@ -273,8 +273,9 @@ class YoloDetector:
                 d = self.run(tile)
                 th, tw = tile.shape[:2]
                 # a box cut by an inner tile edge is partial: the neighbouring tile sees it whole
-                cut = (((d.xyxy[:, 0] <= margin) & (x0 > 0)) | ((d.xyxy[:, 1] <= margin) & (y0 > 0)) |
-                       ((d.xyxy[:, 2] >= tw - margin) & (x0 + tw < w)) | ((d.xyxy[:, 3] >= th - margin) & (y0 + th < h)))
+                cut = (((d.xyxy[:, 0] <= margin) & (x0 > 0)) | ((d.xyxy[:, 1] <= margin) & (y0 > 0))
+                       | ((d.xyxy[:, 2] >= tw - margin) & (x0 + tw < w))
+                       | ((d.xyxy[:, 3] >= th - margin) & (y0 + th < h)))
                 d = d.take(~cut)
                 d.xyxy = d.xyxy + np.array([x0, y0, x0, y0], np.float64)
                 parts.append(d)

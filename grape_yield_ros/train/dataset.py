@@ -447,11 +447,13 @@ def drop_poorly_covered(root: Path, frames: list[dict], min_coverage: float) -> 
 
 
 def tree_hash(root) -> str:
-    """sha256 over the dataset's images and labels (relative paths and bytes), for model metadata."""
+    """sha256 over the dataset's images and label files (relative paths and bytes), for model
+    metadata; not the ``labels/*.cache`` files a trainer leaves there."""
     root = Path(root)
     h = hashlib.sha256()
     for p in sorted(root.rglob("*")):
-        if p.is_file() and p.parts[len(root.parts)] in ("images", "labels"):
+        if (p.is_file() and p.parts[len(root.parts)] in ("images", "labels")
+                and p.suffix.lower() in IMAGE_SUFFIXES + (".txt",)):
             h.update(str(p.relative_to(root)).encode())
             h.update(p.read_bytes())
     return h.hexdigest()

@@ -243,8 +243,8 @@ def train_yolo(data_dir, output, options: YoloTrainOptions = YoloTrainOptions(),
                         time=options.hours or None, patience=options.patience, fraction=options.fraction,
                         close_mosaic=options.close_mosaic, cache="ram" if options.cache else False,
                         # from a yaml: from scratch; from one of our checkpoints: its weights
-                        pretrained=not str(options.model).endswith((".yaml", ".yml")), amp=False, plots=False, project=str(work / "runs"), name="train",
-                        exist_ok=True, verbose=False)
+                        pretrained=not str(options.model).endswith((".yaml", ".yml")), amp=False, plots=False,
+                        project=str(work / "runs"), name="train", exist_ok=True, verbose=False)
             trainer = model.trainer
             best = Path(trainer.best) if Path(trainer.best).is_file() else Path(trainer.last)
             metrics = {k: float(v) for k, v in (trainer.metrics or {}).items() if isinstance(v, (int, float))}
