@@ -137,6 +137,7 @@ class Pipeline:
     def process(self, frame: Frame) -> FrameResult:
         t0 = time.perf_counter()
         peaks = self.depth.detect(frame)
+        t_depth = time.perf_counter()
         R = self.params.berry.prior_radius_mm / 1000.0
         extra, det = {}, None
         if self.yolo is not None and (frame.color is not None or frame.color_compressed is not None):
@@ -161,5 +162,6 @@ class Pipeline:
             cloud = frame_cloud(frame, peaks.filtered_depth, self.registration(frame.calibration),
                                 self.params.registration.cloud_color_reduction)
         t2 = time.perf_counter()
-        timings = {**peaks.timings_ms, **extra, "depth_stage": 1e3 * (t1 - t0), "cloud": 1e3 * (t2 - t1)}
+        timings = {**peaks.timings_ms, **extra, "depth_stage": 1e3 * (t_depth - t0), "berries": 1e3 * (t1 - t0),
+                   "cloud": 1e3 * (t2 - t1)}
         return FrameResult(frame, peaks, berries, figures, cloud, timings, det)
