@@ -95,3 +95,20 @@ def test_runtime_never_imports_torch_or_ultralytics():
             "print('BAD', bad) if bad else print('OK')\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.stdout.strip().endswith("OK"), r.stdout + r.stderr
+
+
+@pytest.mark.parametrize("detector", ["fused", "yolo"])
+def test_a_colour_image_that_does_not_decode_does_not_stop_the_frame(detector):
+    from grape_yield_ros.core.pipeline import Pipeline
+
+    frame = next(iter(FrameReader(BAGS / "note10_field.mcap")))
+    bad = frame.replace(color=None, color_compressed=b"\xff\xd8\xff\xe0" + b"\x00" * 64, color_format="jpeg")
+    p = Pipeline(detector=detector)
+    good = p.process(frame)
+    res = p.process(bad)
+    assert res.warnings and "not decoded" in res.warnings[0] and res.cloud is None
+    assert not good.warnings and good.cloud is not None
+    if detector == "fused":        # the depth berries, as --detector peaks gives them
+        assert len(res.berries) > 10 and set(res.berries.source) == {"peak"}
+    else:
+        assert len(res.berries) == 0

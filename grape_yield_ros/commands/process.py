@@ -69,6 +69,7 @@ def run(args) -> int:
     index = 0
     t_start = time.perf_counter()
     bag_stats = []
+    warned = 0
     try:
         for reader in readers:
             log.info("%s: profile %s, %s frames expected", reader.path, reader.profile,
@@ -79,6 +80,9 @@ def run(args) -> int:
                         break
                     frame = frame.replace(index=index)
                     result = pipeline.process(frame)
+                    for w in result.warnings:
+                        log.warning("%s frame %d: %s", reader.path, index, w)
+                        warned += 1
                     messages = [] if args.no_mcap else result_messages(types, result)
                     extra = {"bag": str(reader.path)}
                     if "fix" in frame.extras:  # GPS tag of the capture (note10 /note10/fix)
@@ -95,7 +99,7 @@ def run(args) -> int:
                 break
     finally:
         progress.close()
-        writer.close(error=error, extra={"bags": bag_stats})
+        writer.close(error=error, extra={"bags": bag_stats, "frame_warnings": warned})
     dt = time.perf_counter() - t_start
     tot = writer.totals()
     print(f"{tot['frames']} frames, {tot['berry_count']} berries "

@@ -35,6 +35,8 @@ class FrameResult:
     timings_ms: dict = field(default_factory=dict)
     #: the YOLO boxes (full-resolution colour pixels) where the detector ran, else None
     detections: object = None
+    #: what went wrong with this frame without stopping it (a colour image that does not decode)
+    warnings: list = field(default_factory=list)
 
 
 def cloud_reduction(frame: Frame, configured: int) -> int:
@@ -135,33 +137,45 @@ class Pipeline:
         return det
 
     def process(self, frame: Frame) -> FrameResult:
+        """One frame through the stages. A colour image that cannot be decoded does not stop the
+        frame: it is reported in ``warnings``, and the frame goes on with its depth (``fused``:
+        the depth berries; ``yolo``: none; no coloured cloud)."""
+        from ..errors import ConversionError
+
         t0 = time.perf_counter()
         peaks = self.depth.detect(frame)
         t_depth = time.perf_counter()
         R = self.params.berry.prior_radius_mm / 1000.0
-        extra, det = {}, None
-        if self.yolo is not None and (frame.color is not None or frame.color_compressed is not None):
+        extra, det, warnings = {}, None, []
+        has_colour = frame.color is not None or frame.color_compressed is not None
+        if self.yolo is not None and has_colour:
             ty = time.perf_counter()
-            det = self.detect_colour(frame, peaks.filtered_depth)
+            try:
+                det = self.detect_colour(frame, peaks.filtered_depth)
+            except ConversionError as exc:
+                warnings.append(f"colour image not decoded ({exc}): no YOLO berries in this frame")
+                has_colour = False
+            extra = {"yolo": 1e3 * (time.perf_counter() - ty)}
+        if det is not None:
             berries, _ = snapped_yolo_berries(det, peaks, self.registration(frame.calibration), R,
                                               self.params.snapping)
             berries = merge_converged(berries, R, self.params.fusion)
-            extra = {"yolo": 1e3 * (time.perf_counter() - ty)}
             if self.detector == "fused":
                 berries = fuse(berries, berries_from_peaks(peaks, R), R, self.params.fusion)
-        elif self.detector == "fused":
-            berries = berries_from_peaks(peaks, R)   # a depth frame without colour: the depth berries
-        elif self.yolo is not None:
-            berries = Berries()        # a depth frame without colour: nothing for YOLO to see
+        elif self.yolo is not None and self.detector != "fused":
+            berries = Berries()        # nothing for YOLO to see
         else:
-            berries = berries_from_peaks(peaks, R)
+            berries = berries_from_peaks(peaks, R)   # peaks; or fused where there is no colour to see
         figures = yield_figures(berries, self.params.sections["yield"].berry_density_g_per_ml)
         t1 = time.perf_counter()
         cloud = None
-        if self.cloud and (frame.color is not None or frame.color_compressed is not None):
-            cloud = frame_cloud(frame, peaks.filtered_depth, self.registration(frame.calibration),
-                                self.params.registration.cloud_color_reduction)
+        if self.cloud and has_colour:
+            try:
+                cloud = frame_cloud(frame, peaks.filtered_depth, self.registration(frame.calibration),
+                                    self.params.registration.cloud_color_reduction)
+            except ConversionError as exc:
+                warnings.append(f"colour image not decoded ({exc}): no coloured cloud")
         t2 = time.perf_counter()
         timings = {**peaks.timings_ms, **extra, "depth_stage": 1e3 * (t_depth - t0), "berries": 1e3 * (t1 - t0),
                    "cloud": 1e3 * (t2 - t1)}
-        return FrameResult(frame, peaks, berries, figures, cloud, timings, det)
+        return FrameResult(frame, peaks, berries, figures, cloud, timings, det, warnings)
