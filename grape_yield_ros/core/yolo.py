@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import json
 import logging
-import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -163,7 +162,6 @@ class YoloDetector:
         px = json.loads(meta.get("grape_yield.berry_px", "{}") or "{}")
         #: the berry box side the model learnt, in its input pixels (median of its training labels)
         self.berry_px = float(px.get("median", 32.0))
-        self._lock = threading.Lock()
 
     @staticmethod
     def _names(meta: dict) -> tuple[str, ...]:
