@@ -59,7 +59,8 @@ def test_train_one_epoch_offline_and_the_runtime_loads_it(tmp_path, monkeypatch)
                                                                   min_coverage=0.0))
     out = tmp_path / "m.onnx"
     with NetworkGuard() as guard:                 # over and above the guard train_yolo sets itself
-        meta = train_yolo(ds, out, YoloTrainOptions(epochs=1, batch=2, imgsz=128, workers=0))
+        meta = train_yolo(ds, out, YoloTrainOptions(epochs=1, batch=2, imgsz=128, workers=0),
+                          checkpoint=tmp_path / "m.pt")
     assert guard.attempts == []
     assert out.is_file() and out.stat().st_size < 15e6
     assert not (tmp_path / "home").exists()
@@ -69,6 +70,11 @@ def test_train_one_epoch_offline_and_the_runtime_loads_it(tmp_path, monkeypatch)
     det = YoloDetector(YoloParams(model_path=str(out), conf_threshold=0.0001))
     assert det.names == ("berry", "bunch") and det.imgsz == 128 and det.dynamic
     assert det.metadata["grape_yield.dataset_hash"] == json.loads((ds / "report.json").read_text())["hash"]
+    # neither file names this run's temporary directory
+    assert not any("grape-yolo-" in v for v in det.metadata.values())
+    import torch
+    ck = torch.load(str(tmp_path / "m.pt"), map_location="cpu", weights_only=False)
+    assert ck["train_args"]["data"] == str(ds / "data.yaml") and "grape-yolo-" not in str(ck["model"].args)
     img = cv2.imread(str(next((ds / "images" / "train").glob("*.jpg"))))
     d = det.run(img)
     assert len(d) > 0 and np.all((d.xyxy >= 0) & (d.xyxy <= [640, 480, 640, 480]))

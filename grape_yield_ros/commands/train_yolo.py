@@ -44,6 +44,6 @@ def run(args) -> int:
                             hours=args.hours, workers=args.workers, device=args.device, seed=args.seed,
                             fraction=args.fraction, close_mosaic=args.close_mosaic,
                             cache=args.cache)
-    command = " ".join(shlex.quote(a) for a in ["grape-yield", *sys.argv[2:]]) if len(sys.argv) > 2 else ""
+    command = " ".join(shlex.quote(a) for a in ["grape-yield", *sys.argv[1:]]) if len(sys.argv) > 1 else ""
     train_yolo(args.data, args.output, opts, command=command, checkpoint=args.checkpoint)
     return 0

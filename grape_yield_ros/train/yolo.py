@@ -220,6 +220,34 @@ def label_box_stats(data_dir, imgsz: int, split: str = "train", max_images: int 
             "p95": round(float(np.percentile(a, 95)), 2), "n": int(a.size)}
 
 
+def scrub_paths(value, work: Path, dataset: str):
+    """``value`` with this run's temporary directory ``work`` replaced: its ``data.yaml`` by the
+    dataset's as the user gave it, anything else under it by a relative path (a shipped model
+    names no path of the machine it was trained on). Dicts are scrubbed value by value."""
+    if isinstance(value, dict):
+        return {k: scrub_paths(v, work, dataset) for k, v in value.items()}
+    if isinstance(value, str):
+        return value.replace(str(work / "data.yaml"), str(Path(dataset) / "data.yaml")).replace(str(work), ".")
+    return value
+
+
+def save_checkpoint(best: Path, dest: Path, work: Path, dataset: str) -> None:
+    """Copy the trainer's best checkpoint to ``dest`` with :func:`scrub_paths` applied to its
+    training arguments (the checkpoint's and its model's)."""
+    import torch
+
+    ck = torch.load(str(best), map_location="cpu", weights_only=False)
+    if isinstance(ck.get("train_args"), dict):
+        ck["train_args"] = scrub_paths(ck["train_args"], work, dataset)
+    for key in ("model", "ema"):
+        if isinstance(getattr(ck.get(key), "args", None), dict):
+            ck[key].args = scrub_paths(ck[key].args, work, dataset)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    tmp = dest.with_name(f".{dest.name}.tmp")
+    torch.save(ck, str(tmp))
+    os.replace(tmp, dest)
+
+
 def train_yolo(data_dir, output, options: YoloTrainOptions = YoloTrainOptions(), command: str = "",
                checkpoint=None) -> dict:
     """Train on the YOLO dataset ``data_dir`` and export ``output`` (.onnx), written atomically;
@@ -250,8 +278,7 @@ def train_yolo(data_dir, output, options: YoloTrainOptions = YoloTrainOptions(),
             metrics = {k: float(v) for k, v in (trainer.metrics or {}).items() if isinstance(v, (int, float))}
             epochs_done = int(getattr(trainer, "epoch", options.epochs - 1)) + 1
             if checkpoint:
-                Path(checkpoint).parent.mkdir(parents=True, exist_ok=True)
-                shutil.copyfile(best, checkpoint)
+                save_checkpoint(best, Path(checkpoint), work, str(data_dir))
             trained = YOLO(str(best))
             onnx_path = Path(trained.export(format="onnx", imgsz=options.imgsz, simplify=False, dynamic=True,
                                             half=False, device="cpu", opset=17))
@@ -265,11 +292,13 @@ def train_yolo(data_dir, output, options: YoloTrainOptions = YoloTrainOptions(),
             "grape_yield.metrics": json.dumps(metrics),
             "grape_yield.training": json.dumps({"command": command, "options": asdict(options),
                                                 "epochs_done": epochs_done, "seconds": round(time.time() - t0, 1),
-                                                "dataset": str(data_dir.resolve())}),
+                                                "dataset": str(data_dir)}),
         }
         import onnx
 
         m = onnx.load(str(onnx_path))
+        for p in m.metadata_props:            # ultralytics' own (description, args) name the temp dir
+            p.value = scrub_paths(p.value, work, str(data_dir))
         have = {p.key: p for p in m.metadata_props}
         for k, v in meta.items():
             p = have.get(k) or m.metadata_props.add()
