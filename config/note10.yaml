@@ -95,6 +95,9 @@
       merge_radii: 0.6
       claim_radii: 1.0
       support_radii: 4.0
+      patch_radii: 3.0
+      patch_min_neighbours: 3
+      patch_min_spread: 0.15
       knn_k: 3
       knn_max_radii: 8.0
     berry:

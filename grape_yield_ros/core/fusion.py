@@ -91,7 +91,7 @@ def depth_fill(centres: np.ndarray, sizes: np.ndarray, depth_m: np.ndarray, reg:
     its box is filled; netting against the sky, or a gap between leaves, is mostly empty."""
     if len(centres) == 0:
         return np.zeros(0)
-    cam_c, cam_d = reg.calib.color, reg._depth_camera(depth_m.shape)
+    cam_c, cam_d = reg.calib.color, reg.depth_camera(depth_m.shape)
     s = min(1.0, float(np.sqrt(cam_d.fx * cam_d.fy / (cam_c.fx * cam_c.fy))))
     gw, gh = max(1, int(round(cam_c.width * s))), max(1, int(round(cam_c.height * s)))
     uv = reg.depth_to_color(depth_m).reshape(-1, 2)
@@ -144,7 +144,7 @@ def snapped_yolo_berries(det, peaks, reg: Registration, prior_radius_m: float, p
     if params.enabled:
         # the apex of a berry lies inside its own box: never travel further than the box's half
         # size (in depth pixels), nor the paper's 15 px
-        cam_d, cam_c = reg._depth_camera(depth.shape), reg.calib.color
+        cam_d, cam_c = reg.depth_camera(depth.shape), reg.calib.color
         half = 0.5 * np.min(b.sizes[fin], axis=1) * np.sqrt(cam_d.fx * cam_d.fy / (cam_c.fx * cam_c.fy))
         duv[fin], _ = snap(duv[fin], sm, params, np.minimum(params.max_travel_px, half))
     z = _bilinear(sm.astype(np.float64), duv[fin, 0], duv[fin, 1])
@@ -154,7 +154,7 @@ def snapped_yolo_berries(det, peaks, reg: Registration, prior_radius_m: float, p
     z = np.where(np.isfinite(z), z, depth[vi, ui])
     good = np.isfinite(z) & (z > 0)
     keep = np.flatnonzero(fin)[good]
-    cam = reg._depth_camera(depth.shape)
+    cam = reg.depth_camera(depth.shape)
     pts = backproject(duv[keep, 0], duv[keep, 1], z[good], cam, reg.params.apply_distortion)
     # the box's size at that depth must be a berry's: r = half the box side * z / f (colour camera)
     zc = (pts @ reg.calib.R.T + reg.calib.T)[:, 2]
@@ -176,8 +176,8 @@ def _merge_close(centres: np.ndarray, score: np.ndarray, dist: float) -> np.ndar
     return np.array(sorted(kept), dtype=np.int64)
 
 
-def in_a_patch(centres: np.ndarray, which: np.ndarray, radius: float, min_neighbours: int = 3,
-               min_spread: float = 0.15) -> np.ndarray:
+def in_a_patch(centres: np.ndarray, which: np.ndarray, radius: float, min_neighbours: int,
+               min_spread: float) -> np.ndarray:
     """(len(which),) bool: centre ``which[i]`` has at least ``min_neighbours`` others within
     ``radius`` and they spread over a surface (the second principal axis of their offsets is at
     least ``min_spread`` of the first, in std), as the berries of a bunch do; a row of boxes
@@ -248,7 +248,8 @@ def fuse(yolo: Berries, depth: Berries, prior_radius_m: float, params: FusionPar
         else:
             near = np.zeros(len(alone), bool)
         # or a bunch of boxes around it: neighbours spread over a surface, not in a row (a cane)
-        alone = alone[near | in_a_patch(yolo.centres_m, alone, 3.0 * R)]
+        alone = alone[near | in_a_patch(yolo.centres_m, alone, params.patch_radii * R, params.patch_min_neighbours,
+                                        params.patch_min_spread)]
     if len(alone):
         parts.append(_take(yolo, alone))
     if np.any(claimed_by < 0):

@@ -388,6 +388,12 @@ class FusionParams(StageParams):
     support_radii: float = param(4.0, "--detector fused: a YOLO berry that no depth berry confirms is kept only "
                                       "where a depth berry lies within this many radii (it is in a bunch); 0 = "
                                       "keep them all", lo=0.0, hi=1000.0)
+    patch_radii: float = param(3.0, "--detector fused: ... or where other boxes within this many radii spread over "
+                                    "a surface, as a bunch's berries do (not in a row along a cane)", lo=0.0,
+                               hi=100.0)
+    patch_min_neighbours: int = param(3, "--detector fused: ... at least this many of them", lo=1, hi=100)
+    patch_min_spread: float = param(0.15, "--detector fused: ... their second principal axis at least this fraction "
+                                          "of the first (1 = round, 0 = a line)", lo=0.0, hi=1.0)
     knn_k: int = param(3, "--detector fused: drop berries whose k nearest neighbours are far (isolated false "
                           "berries); 0 = off", lo=0, hi=50)
     knn_max_radii: float = param(8.0, "--detector fused: ... further than this many radii (their median)",

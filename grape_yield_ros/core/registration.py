@@ -537,7 +537,8 @@ class Registration:
 
     # ---- precomputation
 
-    def _depth_camera(self, shape: tuple[int, int]) -> CameraModel:
+    def depth_camera(self, shape: tuple[int, int]) -> CameraModel:
+        """The depth camera for a depth image of ``shape`` (H, W): the calibration's, or a scaled copy."""
         h, w = shape
         cam = self.calib.depth
         if (h, w) == (cam.height, cam.width):
@@ -552,7 +553,7 @@ class Registration:
         got = self._rays.get(shape)
         if got is not None:
             return got
-        cam = self._depth_camera(shape)
+        cam = self.depth_camera(shape)
         h, w = shape
         vv, uu = np.mgrid[0:h, 0:w]
         rays = backproject(uu.ravel(), vv.ravel(), 1.0, cam, self._apply)
@@ -678,7 +679,7 @@ class Registration:
         if q.shape[0] == 0:
             return np.empty((0, 2))
         cam_c = self.calib.color
-        cam_d = self._depth_camera(d.shape)
+        cam_d = self.depth_camera(d.shape)
         # Grid cell ~ one depth pixel's footprint in the colour image (focal length ratio).
         f = min(1.0, float(np.sqrt((cam_d.fx * cam_d.fy) / (cam_c.fx * cam_c.fy))))
         gw, gh = max(1, int(round(cam_c.width * f))), max(1, int(round(cam_c.height * f)))

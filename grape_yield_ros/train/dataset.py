@@ -37,6 +37,7 @@ import numpy as np
 
 from ..core.depth_berries import DepthBerryDetector
 from ..core.params import PipelineParams
+from ..core.pipeline import RegistrationCache
 from ..core.registration import Registration
 from ..core.types import Frame
 from ..errors import GrapeYieldError, ParameterError
@@ -335,6 +336,7 @@ def make_dataset(lab_bags, backgrounds, out_dir, params: PipelineParams | None =
     splits = assign_splits(names, options.split, options.seed)
     bgs = load_backgrounds(backgrounds, options.image_width, params.ingest) if options.augment_copies else []
     rng = np.random.default_rng(options.seed)
+    registrations = RegistrationCache()      # one per calibration: a bag's frames share theirs
     R = params.berry.prior_radius_mm / 1000.0
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", dir=out_dir.parent))
@@ -354,7 +356,7 @@ def make_dataset(lab_bags, backgrounds, out_dir, params: PipelineParams | None =
                 img = frame_image(frame, options.image_width)
                 H, W = img.shape[:2]
                 scale = W / frame.calibration.color.width
-                reg = Registration(frame.calibration, params.registration)
+                reg = registrations.get(frame.calibration, params.registration)
                 boxes, peaks = berry_boxes(frame, detector, reg, R, scale, options.fallback_box_px)
                 bunch = bunch_box(boxes, options.bunch_margin_px, W, H)
                 lines = yolo_label_lines(boxes, bunch, W, H)
