@@ -100,7 +100,35 @@
       patch_min_spread: 0.15
       knn_k: 3
       knn_max_radii: 8.0
+    sizing:
+      method: colour
+      min_radius_px: 20.0
+      search_lo: 0.5
+      search_hi: 1.3
+      rays: 48
+      keep_rays: 0.5
+      fit_centre_min_px: 12.0
+      min_rays: 8
+      relative_floor: 0.05
+      edge_floor_px: 1.0
+      min_berries: 5
+      with_hough: true
+      hough_agree: 0.15
+      hough_max_radius_px: 24.0
+      hough_crop_radii: 2.0
+      r_max_mm: 10.0
+      grow_step_mm: 0.2
+      grow_overlap: 0.5
+      grow_shrink: 0.1
+      grow_iterations: 60
+      grow_start_mm: 4.0
     berry:
       prior_radius_mm: 7.0
     yield:
       berry_density_g_per_ml: 1.08
+    views:
+      enabled: true
+      match_radii: 0.6
+      max_rotation_deg: 15.0
+      min_overlap: 0.45
+      min_berries: 8

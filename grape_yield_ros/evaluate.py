@@ -18,6 +18,12 @@ one-to-one, nearest first. Then, per frame:
 Precision is TP / (TP + FP), recall TP / counted. Count R^2 is given two ways: of the
 linear fit of TP against the counted berries (the paper's Fig. 9a / 17a), and against
 the 1:1 line of detected (TP + FP) vs counted (stricter: a biased count loses).
+
+Sizes (:func:`size_records`), over the TPs: radius error against the truth's
+volume-equivalent radius (MAE, bias in % of the mean true radius), 3D centre error, and
+per frame the error of the TPs' summed sphere volume against their true volume (the sizing's
+own share of the volume error; missed berries are the recall's). Each beside a constant
+``prior_mm`` radius on the same berries, the baseline a sizing method has to beat.
 """
 
 from __future__ import annotations
@@ -150,20 +156,82 @@ def summarise(scores: list[FrameScore]) -> dict:
     }
 
 
+def size_records(det: np.ndarray, truth_frame: dict, match: dict[int, int], counted: np.ndarray) -> dict:
+    """Per TP of one frame: estimated and true radius (mm), centre error (mm); ``det`` (N, 6) as
+    :func:`read_detections` gives it (finite ``u, v`` rows, in the order matched)."""
+    tb = truth_frame["berries"]
+    pairs = [(i, j) for i, j in match.items() if counted[j] and np.isfinite(det[i, 5])]
+    est = np.array([det[i, 5] for i, _ in pairs])
+    true = np.array([tb[j]["radius_mm"] for _, j in pairs])
+    cerr = np.array([np.linalg.norm(det[i, 2:5] - np.asarray(tb[j]["centre_m"])) * 1e3 for i, j in pairs])
+    return {"frame": int(truth_frame["frame"]), "est_mm": est.tolist(), "true_mm": true.tolist(),
+            "centre_err_mm": cerr.tolist()}
+
+
+def summarise_sizes(records: list[dict], prior_mm: float = 7.0) -> dict:
+    """Radius MAE and bias, centre error and per-frame volume error over size records, with the
+    constant-``prior_mm`` baseline on the same berries."""
+    est = np.concatenate([np.asarray(r["est_mm"], float) for r in records]) if records else np.zeros(0)
+    true = np.concatenate([np.asarray(r["true_mm"], float) for r in records]) if records else np.zeros(0)
+    cerr = np.concatenate([np.asarray(r["centre_err_mm"], float) for r in records]) if records else np.zeros(0)
+    if len(true) == 0:
+        return {"berries": 0}
+
+    def vol_err(r, key):
+        t = np.sum(np.asarray(r["true_mm"]) ** 3)
+        e = np.sum(np.asarray(r[key]) ** 3) if key else prior_mm ** 3 * len(r["true_mm"])
+        return abs(e / t - 1.0)
+
+    frames = [r for r in records if len(r["true_mm"])]
+    ve = np.array([vol_err(r, "est_mm") for r in frames])
+    vp = np.array([vol_err(r, None) for r in frames])
+    small = true < np.percentile(true, 10)
+    return {"berries": int(len(true)), "frames": len(frames),
+            "radius_mae_mm": float(np.mean(np.abs(est - true))),
+            "radius_bias_pct": float(100.0 * (np.mean(est) / np.mean(true) - 1.0)),
+            "radius_corr": float(np.corrcoef(est, true)[0, 1]) if np.ptp(est) > 0 and np.ptp(true) > 0 else float("nan"),
+            "smallest_tenth_mae_mm": float(np.mean(np.abs(est - true)[small])) if small.any() else float("nan"),
+            "volume_err_pct_median": float(100.0 * np.median(ve)), "volume_err_pct_max": float(100.0 * np.max(ve)),
+            "centre_err_mm_median": float(np.median(cerr)), "centre_err_mm_mean": float(np.mean(cerr)),
+            "prior_mm": prior_mm, "prior_radius_mae_mm": float(np.mean(np.abs(prior_mm - true))),
+            "prior_radius_bias_pct": float(100.0 * (prior_mm / np.mean(true) - 1.0)),
+            "prior_smallest_tenth_mae_mm": float(np.mean(np.abs(prior_mm - true)[small])) if small.any() else float("nan"),
+            "prior_volume_err_pct_median": float(100.0 * np.median(vp))}
+
+
+def truth_distinct(truth: dict, min_visible: float = 0.3) -> list[dict]:
+    """The truth's scenes (runs of frames with the same berries: a turntable's views, a rover's
+    frames of one bunch) and the distinct counted berries of each, over all its frames."""
+    scenes: list[dict] = []
+    last = None
+    for tf in truth["frames"]:
+        key = tuple(round(float(b["radius_mm"]), 3) for b in tf["berries"])
+        seen = {i for i, b in enumerate(tf["berries"]) if b["of_interest"] and b["visible_color"] >= min_visible}
+        if scenes and key == last:
+            scenes[-1]["frames"].append(int(tf["frame"]))
+            scenes[-1]["_seen"] |= seen
+        else:
+            scenes.append({"frames": [int(tf["frame"])], "_seen": set(seen)})
+        last = key
+    return [{"frames": s["frames"], "berry_count": len(s["_seen"])} for s in scenes]
+
+
 def read_detections(out_dir) -> dict[int, np.ndarray]:
-    """``{frame: (N, 5) colour u, v and centre x, y, z (m, depth optical frame)}`` from ``OUT/berries.csv``."""
+    """``{frame: (N, 6) colour u, v, centre x, y, z (m, depth optical frame), radius (mm)}`` from
+    ``OUT/berries.csv``."""
     path = Path(out_dir) / "berries.csv"
     if not path.is_file():
         raise GrapeYieldError(f"{path}: no berries.csv (is this a `grape-yield process` output directory?)")
     per: dict[int, list] = {}
     with open(path, newline="") as fh:
         for row in csv.DictReader(fh):
-            vals = tuple(float(row[c]) if row.get(c) else np.nan for c in ("u", "v", "x_m", "y_m", "z_m"))
+            vals = tuple(float(row[c]) if row.get(c) else np.nan
+                         for c in ("u", "v", "x_m", "y_m", "z_m", "radius_mm"))
             per.setdefault(int(row["frame"]), []).append(vals)
-    return {k: np.array(v, dtype=np.float64).reshape(-1, 5) for k, v in per.items()}
+    return {k: np.array(v, dtype=np.float64).reshape(-1, 6) for k, v in per.items()}
 
 
-def evaluate(out_dir, truth_path, *, frame_offset: int = 0, min_visible: float = 0.3) -> dict:
+def evaluate(out_dir, truth_path, *, frame_offset: int = 0, min_visible: float = 0.3, prior_mm: float = 7.0) -> dict:
     """Score one ``process`` output directory against one truth file.
 
     ``frame_offset``: the output's frame number of the truth's frame 0 (``process`` numbers
@@ -173,12 +241,23 @@ def evaluate(out_dir, truth_path, *, frame_offset: int = 0, min_visible: float =
     dets = read_detections(out_dir)
     summary = json.loads((Path(out_dir) / "summary.json").read_text())
     processed = {f["frame"] for f in summary["frames"]}
-    scores = []
+    scores, sizes = [], []
     for tf in truth["frames"]:
         k = int(tf["frame"]) + frame_offset
         if k not in processed:
             continue
-        det = dets.get(k, np.zeros((0, 5)))
-        scores.append(score_frame(det[:, :2], tf, min_visible=min_visible, det_xyz=det[:, 2:]))
+        det = dets.get(k, np.zeros((0, 6)))
+        scores.append(score_frame(det[:, :2], tf, min_visible=min_visible, det_xyz=det[:, 2:5]))
+        m, counted, _ = match_frame(det[:, :2], tf, min_visible=min_visible, det_xyz=det[:, 2:5])
+        sizes.append(size_records(det[np.all(np.isfinite(det[:, :2]), axis=1)], tf, m, counted))
+    # the bag's distinct berries (each counted once over the frames that show it) against the truth's
+    frames = {int(tf["frame"]) + frame_offset for tf in truth["frames"]}
+    groups = [g for g in summary.get("totals", {}).get("views", []) if set(g["frames"]) <= frames]
+    scenes = truth_distinct(truth, min_visible)
+    distinct = {"truth_scenes": len(scenes), "truth_berries": int(sum(s["berry_count"] for s in scenes)),
+                "bunches": len(groups) if groups else None,
+                "berries": int(sum(g["berry_count"] for g in groups)) if groups else None,
+                "frames_sum": int(sum(f["berry_count"] for f in summary["frames"] if f["frame"] in frames))}
     return {"truth": str(truth_path), "scene": truth.get("scene"), "profile": truth.get("profile"),
-            "per_frame": [s.__dict__ for s in scores], **summarise(scores)}
+            "per_frame": [s.__dict__ for s in scores], **summarise(scores),
+            "size_records": sizes, "sizes": summarise_sizes(sizes, prior_mm), "distinct": distinct}

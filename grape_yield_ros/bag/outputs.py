@@ -30,7 +30,10 @@ def _fmt(x: float, nd: int) -> str:
 class ResultWriter:
     """Streams per-frame results to ``out_dir``; call :meth:`close` (or use ``with``)."""
 
-    def __init__(self, out_dir, *, config: dict, versions: dict | None = None, mcap: bool = True):
+    def __init__(self, out_dir, *, config: dict, versions: dict | None = None, mcap: bool = True,
+                 views=None, prior_radius_m: float = 7e-3, density_g_per_ml: float = 1.08):
+        """``views``: :class:`..core.params.ViewsParams` (None: the totals are the frames' sum);
+        ``density_g_per_ml`` turns the distinct berries' volume into mass."""
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self._csv_tmp = self.out / ".berries.csv.partial"
@@ -42,6 +45,8 @@ class ResultWriter:
         self.versions = {"grape_yield_ros": __version__, **(versions or {})}
         self.error: str | None = None
         self.bag = None
+        self.views, self.prior, self.density = views, prior_radius_m, density_g_per_ml
+        self._spheres: dict[str, list] = {}      # bag -> [(frame, centres, radii)] for the distinct count
         if mcap:
             from .writer import OutputBagWriter
 
@@ -61,18 +66,43 @@ class ResultWriter:
                                 _fmt(berries.score[i], 4), berries.source[i]])
         self._csv_fh.flush()
         self.frames.append({"frame": frame_index, "stamp_ns": int(stamp_ns), **figures.to_dict(), **(extra or {})})
+        self._spheres.setdefault(str((extra or {}).get("bag", "")), []).append(
+            (frame_index, berries.centres_m.copy(), berries.radius_m.copy()))
         if self.bag is not None:
             for topic, msgtype, msg in messages:
                 self.bag.write(topic, msgtype, msg, stamp_ns)
 
     def totals(self) -> dict:
+        """The bag's totals. ``berry_count``, ``volume_ml`` and ``mass_g`` count each berry once: frames
+        that show one bunch (registered onto each other, :mod:`..core.views`) give its distinct berries,
+        not the sum of its views; ``views`` says which frames were taken as one bunch, and
+        ``frames_sum`` what summing the frames would give."""
         n = [f["berry_count"] for f in self.frames]
         radii = [f["mean_radius_mm"] for f in self.frames if f["mean_radius_mm"] is not None]
-        return {"frames": len(self.frames), "berry_count": int(sum(n)),
-                "mean_berries_per_frame": round(float(np.mean(n)), 3) if n else 0.0,
-                "mean_radius_mm": round(float(np.mean(radii)), 4) if radii else None,
-                "volume_ml": round(float(sum(f["volume_ml"] for f in self.frames)), 4),
-                "mass_g": round(float(sum(f["mass_g"] for f in self.frames)), 4)}
+        frames_sum = {"berry_count": int(sum(n)), "volume_ml": round(float(sum(f["volume_ml"] for f in self.frames)), 4),
+                      "mass_g": round(float(sum(f["mass_g"] for f in self.frames)), 4)}
+        out = {"frames": len(self.frames), **frames_sum,
+               "mean_berries_per_frame": round(float(np.mean(n)), 3) if n else 0.0,
+               "mean_radius_mm": round(float(np.mean(radii)), 4) if radii else None}
+        if self.views is None or not self.views.enabled:
+            out["counting"] = "sum of frames (views.enabled is off: a berry seen in two frames counts twice)"
+            return out
+        from ..core.views import distinct_berries
+
+        groups = []
+        for bag, frames in self._spheres.items():
+            res = distinct_berries(frames, self.prior, self.views)
+            groups += [{"bag": bag, **g} for g in res["groups"]]
+        vol = float(sum(g["volume_ml"] for g in groups))
+        unresolved = [g["frames"] for g in groups if g["unresolved"]]
+        out.update({"berry_count": int(sum(g["berry_count"] for g in groups)), "volume_ml": round(vol, 4),
+                    "mass_g": round(vol * self.density, 4), "frames_sum": frames_sum,
+                    "counting": "distinct berries: frames that show one bunch count its berries once",
+                    "bunches": len(groups), "views": groups})
+        if unresolved:
+            out["overlap_unresolved"] = (f"{len(unresolved)} group(s) of frames show one bunch with too few berries "
+                                         "to tell them apart: each counts its largest frame, not the sum")
+        return out
 
     def close(self, error: str | None = None, extra: dict | None = None) -> None:
         """Finish every file and move it into place (also after an error)."""

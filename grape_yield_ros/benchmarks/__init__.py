@@ -36,6 +36,7 @@ MODULES: tuple[str, ...] = (
     "peaks",
     "pipeline",
     "yolo",
+    "sizing",
 )
 
 NOT_INSTALLED = "anchor not installed: "

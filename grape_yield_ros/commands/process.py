@@ -18,6 +18,9 @@ def add_arguments(p):
     p.add_argument("--no-autoencoder", action="store_true", help="switch the peak autoencoder off")
     p.add_argument("--yolo-model", metavar="ONNX", help="YOLO model for --detector yolo (yolo.model_path; default: the "
                                                         "shipped one)")
+    p.add_argument("--sizing", choices=("colour", "hough", "grown", "prior"),
+                   help="berry sizes (sizing.method; default colour): colour silhouettes, the paper's Hough circles "
+                        "or sphere growing, or the prior radius for all")
     p.add_argument("--no-mcap", action="store_true", help="do not write OUT/output.mcap")
     p.add_argument("--max-frames", type=int, default=0, metavar="N", help="stop after N frames (0: all)")
 
@@ -45,6 +48,8 @@ def run(args) -> int:
         params = params.replace(**{"autoencoder.enabled": False})
     if args.yolo_model:
         params = params.replace(**{"yolo.model_path": args.yolo_model})
+    if args.sizing:
+        params = params.replace(**{"sizing.method": args.sizing})
     pipeline = Pipeline(params, detector=args.detector)
     if pipeline.yolo is not None:
         log.info("YOLO model: %s (input %d px, learnt berry size %.0f px)", pipeline.yolo.path, pipeline.yolo.imgsz,
@@ -63,7 +68,8 @@ def run(args) -> int:
               "yolo_model": None if pipeline.yolo is None else str(pipeline.yolo.path)}
     types = rosbags_types()
     writer = ResultWriter(args.out, config=config, versions={"grape_yield_ros": __version__},
-                          mcap=not args.no_mcap)
+                          mcap=not args.no_mcap, views=params.views, prior_radius_m=params.berry.prior_radius_mm * 1e-3,
+                          density_g_per_ml=params.sections["yield"].berry_density_g_per_ml)
     progress = Progress(total, "frames", stream=sys.stderr)
     error = None
     index = 0
@@ -85,6 +91,8 @@ def run(args) -> int:
                         warned += 1
                     messages = [] if args.no_mcap else result_messages(types, result)
                     extra = {"bag": str(reader.path)}
+                    if result.sizing is not None:
+                        extra["sizing"] = result.sizing.to_dict()
                     if "fix" in frame.extras:  # GPS tag of the capture (note10 /note10/fix)
                         fix = frame.extras["fix"]
                         extra["gps"] = {k: fix[k] for k in ("latitude", "longitude", "altitude")}
@@ -102,7 +110,7 @@ def run(args) -> int:
         writer.close(error=error, extra={"bags": bag_stats, "frame_warnings": warned})
     dt = time.perf_counter() - t_start
     tot = writer.totals()
-    print(f"{tot['frames']} frames, {tot['berry_count']} berries "
-          f"({tot['mean_berries_per_frame']} per frame), mean radius {tot['mean_radius_mm']} mm, "
+    print(f"{tot['frames']} frames, {tot['berry_count']} distinct berries in {tot.get('bunches', tot['frames'])} "
+          f"view group(s) ({tot['mean_berries_per_frame']} per frame), mean radius {tot['mean_radius_mm']} mm, "
           f"volume {tot['volume_ml']} ml, mass {tot['mass_g']} g in {dt:.1f} s -> {args.out}")
     return 1 if error else 0

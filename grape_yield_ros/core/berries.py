@@ -1,8 +1,9 @@
 """Berries as spheres, and the per-frame yield figures computed from them.
 
 A :class:`Berries` set holds N berries of one frame: centres in the depth optical
-frame (metres), model radii (metres), an optional colour-image (Hough) radius, the
-centre in full-resolution colour pixels, a score and the detection source.
+frame (metres), model radii (metres), an optional colour-image radius (the raw colour
+measurement), the centre in full-resolution colour pixels, a score, the detection source
+and where each radius came from.
 """
 
 from __future__ import annotations
@@ -41,6 +42,8 @@ class Berries:
     score: np.ndarray = field(default_factory=lambda: np.zeros(0))
     source: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype="<U5"))
     radius_rgb_m: np.ndarray | None = None
+    #: where each radius came from (:data:`.sizing.SIZE_SOURCES`); ``prior`` until sized
+    size_source: np.ndarray | None = None
 
     def __post_init__(self):
         self.centres_m = np.asarray(self.centres_m, dtype=np.float64).reshape(-1, 3)
@@ -53,6 +56,8 @@ class Berries:
             self.radius_rgb_m = np.full(n, np.nan)
         else:
             self.radius_rgb_m = np.asarray(self.radius_rgb_m, dtype=np.float64).reshape(n)
+        self.size_source = np.broadcast_to(np.asarray("prior" if self.size_source is None else self.size_source,
+                                                      dtype="<U6"), (n,)).copy()
         bad = set(np.unique(self.source)) - set(SOURCES)
         if bad:
             raise ValueError(f"unknown berry source(s) {sorted(bad)}; expected {SOURCES}")

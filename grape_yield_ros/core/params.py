@@ -400,10 +400,79 @@ class FusionParams(StageParams):
                                  lo=0.0, hi=1000.0)
 
 
+@dataclass(frozen=True)
+class SizingParams(StageParams):
+    SECTION: ClassVar[str] = "sizing"
+    method: str = param("colour", "each berry's radius: colour (its silhouette edge in the colour image, weighed "
+                                  "against the frame's other berries by its own measurement error), hough (paper "
+                                  "s.5.1: Hough circles on a crop), grown (paper s.5.2: sphere growing), prior "
+                                  "(berry.prior_radius_mm for every berry)",
+                        choices=("colour", "hough", "grown", "prior"))
+    min_radius_px: float = param(20.0, "decode the colour image at the largest reduction (1, 2, 4, 8) that keeps "
+                                       "a prior-sized berry of the frame at least this many pixels in radius",
+                                 lo=1.0, hi=1000.0, unit="px")
+    search_lo: float = param(0.5, "look for a berry's edge from this fraction of the prior's projected radius...",
+                             lo=0.05, hi=1.0)
+    search_hi: float = param(1.3, "... to this multiple of it (beyond it lies the next berry's edge)", lo=1.0, hi=3.0)
+    rays: int = param(48, "rays cast from each berry's centre to find its edge", lo=8, hi=360)
+    keep_rays: float = param(0.5, "the share of rays, those with the strongest edge, that the circle is fitted to "
+                                  "(the others cross a neighbour that hides the edge)", lo=0.1, hi=1.0)
+    fit_centre_min_px: float = param(12.0, "fit each berry's centre along with its edge where its prior radius "
+                                           "is at least this many pixels of the image sized in (below it, three "
+                                           "unknowns on a few-pixel circle are ill-posed: the detection's centre is "
+                                           "kept)", lo=0.0, hi=1000.0, unit="px")
+    min_rays: int = param(8, "a berry with fewer rays consistent with its circle has no colour size", lo=3, hi=360)
+    relative_floor: float = param(0.05, "the least relative error of one colour size: a berry is no sphere, and "
+                                         "its silhouette shows two of its three axes (a prolate berry 1.15 times "
+                                         "as long as wide looks 2 % larger side-on, 5 % smaller end-on, than its "
+                                         "volume's radius)", lo=0.0, hi=1.0)
+    edge_floor_px: float = param(1.0, "the least error of an edge's position, full-resolution pixels (blur, "
+                                      "demosaicing and JPEG blocks): small berries in pixels lean on the frame's "
+                                      "size", lo=0.0, hi=10.0, unit="px")
+    min_berries: int = param(5, "the frame's own berry size (the centre colour sizes are weighed towards) needs "
+                                "this many colour sizes; fewer: berry.prior_radius_mm", lo=1, hi=1000)
+    with_hough: bool = param(True, "colour: also read each silhouette with the paper's Hough circle and take "
+                                    "the mean of the two where they agree")
+    hough_agree: float = param(0.15, "colour with_hough: the two readings agree within this fraction", lo=0.0,
+                               hi=1.0)
+    hough_max_radius_px: float = param(24.0, "hough: crops are scaled so that the prior radius is at most this "
+                                             "many pixels", lo=4.0, hi=1000.0, unit="px")
+    hough_crop_radii: float = param(2.0, "hough: the crop's half side, in prior projected radii (the paper's "
+                                          "480x480 crop at 4032x3024 scaled with distance)", lo=1.0, hi=10.0)
+    r_max_mm: float = param(10.0, "grown: the largest radius a sphere may reach (paper: 10 mm)", lo=1.0, hi=50.0,
+                            unit="mm")
+    grow_step_mm: float = param(0.2, "grown: growth per iteration (paper: 0.2 mm)", lo=0.001, hi=5.0, unit="mm")
+    grow_overlap: float = param(0.5, "grown: a sphere shrinks once it overlaps a neighbour by more than this "
+                                     "fraction of its radius (paper: 50 %)", lo=0.0, hi=2.0)
+    grow_shrink: float = param(0.1, "grown: a shrinking sphere loses this fraction of its overlap per iteration "
+                                    "(paper: 10 %)", lo=0.0, hi=1.0)
+    grow_iterations: int = param(60, "grown: iterations (fixed, paper s.5.2)", lo=1, hi=10000)
+    grow_start_mm: float = param(4.0, "grown: every sphere's starting radius", lo=0.1, hi=50.0, unit="mm")
+
+
+@dataclass(frozen=True)
+class ViewsParams(StageParams):
+    SECTION: ClassVar[str] = "views"
+    enabled: bool = param(True, "per-bag totals count a berry seen in several frames once (frames registered "
+                                "onto each other by their berries, :mod:`core.views`); off: the frames' sum")
+    match_radii: float = param(0.6, "after registration, a berry within this many radii (the berries' median) of "
+                                    "a known one is that berry again", lo=0.05, hi=5.0)
+    max_rotation_deg: float = param(15.0, "... and the registration turns the bunch by at most this much (a "
+                                          "turntable step, a rover's turn between frames); unrelated bunches align "
+                                          "at any angle", lo=0.0, hi=180.0, unit="deg")
+    min_overlap: float = param(0.45, "a frame shows the bunch of the frame before when this share of the smaller "
+                                     "berry set lands on the other's berries (two unrelated bunches, aligned as "
+                                     "well as they go, reach about a third: a disc of 0.6 radii around each berry "
+                                     "covers 28 % of a packed bunch's face)", lo=0.0, hi=1.0)
+    min_berries: int = param(8, "fewer berries than this cannot be registered: such frames in the same place as "
+                                "the frame before overlap it unresolved (its group keeps its largest frame)",
+                             lo=3, hi=1000)
+
+
 #: Every stage section, in pipeline order. Later stages append theirs here.
 SECTIONS: tuple[type[StageParams], ...] = (
     IngestParams, RegistrationParams, DepthFilterParams, PeakParams, EdgeParams, AutoencoderParams, YoloParams,
-    SnapParams, FusionParams, BerryParams, YieldParams,
+    SnapParams, FusionParams, SizingParams, BerryParams, YieldParams, ViewsParams,
 )
 
 

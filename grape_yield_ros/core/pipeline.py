@@ -2,7 +2,8 @@
 and live by the node graph, so both give the same numbers on the same input.
 
 Stages so far (design.md): depth filter -> persistence peaks -> SDF edge filter ->
-autoencoder -> 3D -> berries (prior radius, paper eq. 9-10) -> yield figures, plus
+autoencoder -> 3D -> berries (prior radius, paper eq. 9-10) -> [YOLO, snapping, fusion] ->
+sizes (:mod:`.sizing`) -> yield figures, plus
 the registered, coloured point cloud.
 """
 
@@ -18,6 +19,7 @@ from .fusion import fuse, merge_converged, snapped_yolo_berries
 from .depth_berries import DepthBerryDetector, DepthPeaks, berries_from_peaks
 from .params import PipelineParams
 from .registration import Registration
+from .sizing import size_berries
 from .types import Calibration, Frame
 
 DETECTORS = ("fused", "yolo", "peaks")
@@ -37,6 +39,8 @@ class FrameResult:
     detections: object = None
     #: what went wrong with this frame without stopping it (a colour image that does not decode)
     warnings: list = field(default_factory=list)
+    #: what sizing did (:class:`.sizing.SizingInfo`), None where the berries kept the prior untouched
+    sizing: object = None
 
 
 def cloud_reduction(frame: Frame, configured: int) -> int:
@@ -166,6 +170,15 @@ class Pipeline:
             berries = Berries()        # nothing for YOLO to see
         else:
             berries = berries_from_peaks(peaks, R)   # peaks; or fused where there is no colour to see
+        t_size = time.perf_counter()
+        sizing = None
+        if len(berries) and (has_colour or self.params.sizing.method in ("grown", "prior")):
+            try:
+                berries, sizing = size_berries(berries, frame, self.params)
+            except ConversionError as exc:
+                warnings.append(f"colour image not decoded ({exc}): berries keep the prior radius")
+                has_colour = False
+        t_sized = time.perf_counter()
         figures = yield_figures(berries, self.params.sections["yield"].berry_density_g_per_ml)
         t1 = time.perf_counter()
         cloud = None
@@ -177,5 +190,6 @@ class Pipeline:
                 warnings.append(f"colour image not decoded ({exc}): no coloured cloud")
         t2 = time.perf_counter()
         timings = {**peaks.timings_ms, **extra, "depth_stage": 1e3 * (t_depth - t0), "berries": 1e3 * (t1 - t0),
+                   "sizing": 1e3 * (t_sized - t_size),
                    "cloud": 1e3 * (t2 - t1)}
-        return FrameResult(frame, peaks, berries, figures, cloud, timings, det, warnings)
+        return FrameResult(frame, peaks, berries, figures, cloud, timings, det, warnings, sizing)
