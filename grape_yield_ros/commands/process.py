@@ -21,6 +21,10 @@ def add_arguments(p):
     p.add_argument("--sizing", choices=("colour", "hough", "grown", "prior"),
                    help="berry sizes (sizing.method; default colour): colour silhouettes, the paper's Hough circles "
                         "or sphere growing, or the prior radius for all")
+    p.add_argument("--overlays", action="store_true",
+                   help="OUT/overlays/frame_NNNNNN.png: each frame's berries drawn on its colour image")
+    p.add_argument("--report", action="store_true",
+                   help="OUT/report.html: one self-contained page (totals, sizes, counts, map, 3D spheres, overlays)")
     p.add_argument("--no-mcap", action="store_true", help="do not write OUT/output.mcap")
     p.add_argument("--max-frames", type=int, default=0, metavar="N", help="stop after N frames (0: all)")
 
@@ -29,6 +33,7 @@ def run(args) -> int:
     import logging
     import sys
     import time
+    from pathlib import Path
 
     from .. import __version__
     from ..bag.outputs import ResultWriter
@@ -67,6 +72,9 @@ def run(args) -> int:
               "autoencoder": None if pipeline.depth.autoencoder is None else str(pipeline.depth.autoencoder.path),
               "yolo_model": None if pipeline.yolo is None else str(pipeline.yolo.path)}
     types = rosbags_types()
+    out = Path(args.out)
+    if args.overlays:
+        (out / "overlays").mkdir(parents=True, exist_ok=True)
     writer = ResultWriter(args.out, config=config, versions={"grape_yield_ros": __version__},
                           mcap=not args.no_mcap, views=params.views, prior_radius_m=params.berry.prior_radius_mm * 1e-3,
                           density_g_per_ml=params.sections["yield"].berry_density_g_per_ml)
@@ -97,6 +105,8 @@ def run(args) -> int:
                         fix = frame.extras["fix"]
                         extra["gps"] = {k: fix[k] for k in ("latitude", "longitude", "altitude")}
                     writer.add_frame(index, frame.stamp_ns, result.berries, result.figures, messages, extra)
+                    if args.overlays:
+                        _write_overlay(out / "overlays", frame, result, log)
                     progress.step(f"{result.figures.berry_count} berries")
                     index += 1
             except BagError as exc:
@@ -108,9 +118,34 @@ def run(args) -> int:
     finally:
         progress.close()
         writer.close(error=error, extra={"bags": bag_stats, "frame_warnings": warned})
+    if args.report:
+        from ..report import write_report
+
+        log.info("report: %s", write_report(out, title=f"Grape yield: {', '.join(Path(b).name for b in args.bags)}"))
     dt = time.perf_counter() - t_start
     tot = writer.totals()
     print(f"{tot['frames']} frames, {tot['berry_count']} distinct berries in {tot.get('bunches', tot['frames'])} "
           f"view group(s) ({tot['mean_berries_per_frame']} per frame), mean radius {tot['mean_radius_mm']} mm, "
           f"volume {tot['volume_ml']} ml, mass {tot['mass_g']} g in {dt:.1f} s -> {args.out}")
     return 1 if error else 0
+
+
+def _write_overlay(folder, frame, result, log) -> None:
+    """One frame's berries on its colour image (about 1000 px wide); a colour image that does not
+    decode gives no overlay, and says so."""
+    from ..errors import ConversionError
+    from ..report import overlay, write_image_atomic
+
+    if frame.color is None and frame.color_compressed is None:
+        return
+    w = frame.calibration.color.width
+    red = max([r for r in (1, 2, 4, 8) if w / r >= 1000] or [1])
+    try:
+        img = frame.color_image(red)
+    except ConversionError as exc:
+        log.warning("frame %d: no overlay (%s)", frame.index, exc)
+        return
+    f = result.figures
+    title = (f"frame {frame.index}: {f.berry_count} berries, mean radius "
+             f"{f.mean_radius_mm:.2f} mm, {f.mass_g:.1f} g" if f.berry_count else f"frame {frame.index}: no berries")
+    write_image_atomic(folder / f"frame_{frame.index:06d}.png", overlay(img, result.berries, frame.calibration, title))
