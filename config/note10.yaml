@@ -116,6 +116,8 @@
       hough_agree: 0.15
       hough_max_radius_px: 24.0
       hough_crop_radii: 2.0
+      depth_fit_radii: 0.7
+      depth_min_pixels: 12
       r_max_mm: 10.0
       grow_step_mm: 0.2
       grow_overlap: 0.5

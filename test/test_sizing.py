@@ -136,3 +136,30 @@ def test_colour_sizes_on_the_sample_bag_beat_a_wrong_prior():
     assert z["berries"] > 30
     assert z["prior_radius_mae_mm"] > 1.5
     assert z["radius_mae_mm"] < 0.6 and abs(z["radius_bias_pct"]) < 6
+
+
+def test_depth_sphere_recovers_a_cap_and_sees_through_a_linear_rim_bias():
+    from grape_yield_ros.core.sizing import depth_sphere_radii
+
+    cam = CameraModel(640, 480, [[480, 0, 320], [0, 480, 240], [0, 0, 1]])
+    yy, xx = np.mgrid[0:480, 0:640].astype(np.float64)
+    rng = np.random.default_rng(0)
+
+    def scene(bias_mm):
+        # a berry of radius 6 mm, apex at 0.25 m on the optical axis, in front of a wall
+        R, z0 = 0.006, 0.25
+        x = (xx - 320) / 480 * z0
+        y = (yy - 240) / 480 * z0
+        rho2 = x ** 2 + y ** 2
+        cap = z0 + R - np.sqrt(np.clip(R ** 2 - rho2, 0, None))
+        rho = np.sqrt(rho2) / R
+        d = np.where(rho < 1, cap + bias_mm * 1e-3 * rho, z0 + 0.03)    # the rim reads long (linear)
+        return (d + rng.normal(0, 0.0002, d.shape)).astype(np.float32)
+
+    X = np.array([[0.0, 0.0, 0.25]])
+    for bias in (0.0, 2.0):
+        r, se = depth_sphere_radii(X, scene(bias), cam, SizingParams(), 0.007)
+        assert r[0] == pytest.approx(0.006, rel=0.15) and se[0] < 0.002, (bias, r, se)
+    # a flat wall is no sphere
+    r, _ = depth_sphere_radii(X, np.full((480, 640), 0.25, np.float32), cam, SizingParams(), 0.007)
+    assert np.isnan(r[0])

@@ -18,9 +18,9 @@ def add_arguments(p):
     p.add_argument("--no-autoencoder", action="store_true", help="switch the peak autoencoder off")
     p.add_argument("--yolo-model", metavar="ONNX", help="YOLO model for --detector yolo (yolo.model_path; default: the "
                                                         "shipped one)")
-    p.add_argument("--sizing", choices=("colour", "hough", "grown", "prior"),
-                   help="berry sizes (sizing.method; default colour): colour silhouettes, the paper's Hough circles "
-                        "or sphere growing, or the prior radius for all")
+    p.add_argument("--sizing", choices=("colour", "hough", "depth", "grown", "prior"),
+                   help="berry sizes (sizing.method; default colour): colour silhouettes, the paper's Hough circles, "
+                        "a sphere cap fitted to the depth, sphere growing, or the prior radius for all")
     p.add_argument("--overlays", action="store_true",
                    help="OUT/overlays/frame_NNNNNN.png: each frame's berries drawn on its colour image")
     p.add_argument("--report", action="store_true",

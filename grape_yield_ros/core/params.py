@@ -407,7 +407,7 @@ class SizingParams(StageParams):
                                   "against the frame's other berries by its own measurement error), hough (paper "
                                   "s.5.1: Hough circles on a crop), grown (paper s.5.2: sphere growing), prior "
                                   "(berry.prior_radius_mm for every berry)",
-                        choices=("colour", "hough", "grown", "prior"))
+                        choices=("colour", "hough", "depth", "grown", "prior"))
     min_radius_px: float = param(20.0, "decode the colour image at the largest reduction (1, 2, 4, 8) that keeps "
                                        "a prior-sized berry of the frame at least this many pixels in radius",
                                  lo=1.0, hi=1000.0, unit="px")
@@ -439,6 +439,10 @@ class SizingParams(StageParams):
                                              "many pixels", lo=4.0, hi=1000.0, unit="px")
     hough_crop_radii: float = param(2.0, "hough: the crop's half side, in prior projected radii (the paper's "
                                           "480x480 crop at 4032x3024 scaled with distance)", lo=1.0, hi=10.0)
+    depth_fit_radii: float = param(0.7, "depth: fit the berry's depth within this many prior radii of its apex "
+                                        "(beyond it the cap meets its neighbours)", lo=0.1, hi=2.0)
+    depth_min_pixels: int = param(12, "depth: a berry needs this many valid depth samples to be sized",
+                                  lo=4, hi=1000)
     r_max_mm: float = param(10.0, "grown: the largest radius a sphere may reach (paper: 10 mm)", lo=1.0, hi=50.0,
                             unit="mm")
     grow_step_mm: float = param(0.2, "grown: growth per iteration (paper: 0.2 mm)", lo=0.001, hi=5.0, unit="mm")

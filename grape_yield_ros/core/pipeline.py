@@ -172,9 +172,11 @@ class Pipeline:
             berries = berries_from_peaks(peaks, R)   # peaks; or fused where there is no colour to see
         t_size = time.perf_counter()
         sizing = None
-        if len(berries) and (has_colour or self.params.sizing.method in ("grown", "prior")):
+        if len(berries) and (has_colour or self.params.sizing.method in ("depth", "grown", "prior")):
             try:
-                berries, sizing = size_berries(berries, frame, self.params)
+                depth = peaks.filtered_depth
+                berries, sizing = size_berries(berries, frame, self.params, depth,
+                                               self.registration(frame.calibration).depth_camera(depth.shape))
             except ConversionError as exc:
                 warnings.append(f"colour image not decoded ({exc}): berries keep the prior radius")
                 has_colour = False

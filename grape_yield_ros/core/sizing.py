@@ -25,6 +25,9 @@ Methods (``sizing.method``):
 * ``hough``: the paper's s.5.1, for comparison: a crop around each berry (the paper's
   480x480 at 4032x3024, scaled with distance), grey, Sobel magnitude, ``cv2.HoughCircles``,
   the circle nearest the berry's centre. Source ``hough``; none found: ``prior``.
+* ``depth``: the berry's own depth pixels (:func:`depth_sphere_radii`): its cap near the apex
+  fitted with the scattering bias in the model, weighed against the frame like ``colour``.
+  Source ``depth``.
 * ``grown``: the paper's s.5.2 sphere growing (eq. 11-13), vectorised over a neighbour list:
   every sphere grows by ``grow_step_mm`` while its largest overlap with a neighbour is at
   most ``grow_overlap`` of its radius and it is below ``r_max_mm``, and otherwise shrinks by
@@ -49,7 +52,7 @@ from .params import SizingParams
 from .types import Calibration
 
 #: where a berry's size came from (``Berries.size_source``)
-SIZE_SOURCES = ("colour", "hough", "grown", "bunch", "prior")
+SIZE_SOURCES = ("colour", "hough", "depth", "grown", "bunch", "prior")
 
 
 @dataclass
@@ -222,6 +225,63 @@ def hough_radii(grey_u8: np.ndarray, uv: np.ndarray, r_px: np.ndarray, p: Sizing
     return out
 
 
+def depth_sphere_radii(X: np.ndarray, depth_m: np.ndarray, cam, p: SizingParams, prior: float
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Each berry's radius from its own depth pixels (paper eq. 9-10 with the radius measured):
+    ``(radius m, standard error m)``, NaN where too few pixels or no sphere fits.
+
+    Around the berry's surface point, within ``depth_fit_radii`` of its prior radius, the depth is
+    fitted (Gauss-Newton) by ``z = z0 + r - sqrt(r^2 - rho^2) + b rho`` (``rho`` the lateral
+    distance from the apex, m): the sphere's cap, plus a ToF scattering bias that is zero at the
+    apex and grows towards the rim (it reads the rim long; left out, it reads as extra curvature
+    and makes every berry small)."""
+    from .registration import project
+
+    n = len(X)
+    out, se = np.full(n, np.nan), np.full(n, np.nan)
+    if n == 0:
+        return out, se
+    uv, ok = project(X, cam)
+    z = X[:, 2]
+    f = 0.5 * (cam.fx + cam.fy)
+    r_px = f * prior / np.maximum(z, 1e-6) * p.depth_fit_radii
+    g = np.linspace(-1.0, 1.0, 17)
+    gx, gy = np.meshgrid(g, g)
+    keep = gx ** 2 + gy ** 2 <= 1.0
+    gx, gy = gx[keep], gy[keep]
+    px = (uv[:, 0, None] + gx[None] * r_px[:, None]).astype(np.float32)
+    py = (uv[:, 1, None] + gy[None] * r_px[:, None]).astype(np.float32)
+    zz = cv2.remap(np.nan_to_num(depth_m, nan=0.0).astype(np.float32), px, py, cv2.INTER_LINEAR,
+                   borderValue=0.0).astype(np.float64)
+    rho = np.hypot(gx, gy)[None] * r_px[:, None] * z[:, None] / f            # m
+    valid = (zz > 0) & ok[:, None] & (np.abs(zz - z[:, None]) < 2.0 * prior)
+    for i in np.flatnonzero(valid.sum(1) >= p.depth_min_pixels):
+        v = valid[i]
+        q, zi = rho[i, v], zz[i, v]
+        # Gauss-Newton on the exact cap z0 + r - sqrt(r^2 - rho^2) + b rho, from the prior
+        th = np.array([zi.min(), prior, 0.0])
+        for _ in range(12):
+            r_ = max(th[1], 1.05 * q.max())
+            root = np.sqrt(r_ ** 2 - q ** 2)
+            model = th[0] + r_ - root + th[2] * q
+            J = np.column_stack([np.ones_like(q), 1.0 - r_ / root, q])
+            step, *_ = np.linalg.lstsq(J, zi - model, rcond=None)
+            th = th + step
+            th[1] = max(th[1], 1.05 * q.max())
+            if abs(step[1]) < 1e-6:
+                break
+        r_ = th[1]
+        root = np.sqrt(r_ ** 2 - q ** 2)
+        J = np.column_stack([np.ones_like(q), 1.0 - r_ / root, q])
+        resid = zi - (th[0] + r_ - root + th[2] * q)
+        s2 = float(np.sum(resid ** 2)) / max(v.sum() - 3, 1)
+        cov = s2 * np.linalg.pinv(J.T @ J)
+        out[i], se[i] = r_, float(np.sqrt(max(cov[1, 1], 0.0)))
+    bad = ~((out > 0.25 * prior) & (out < 3.0 * prior))
+    out[bad], se[bad] = np.nan, np.nan
+    return out, se
+
+
 def weigh_to_frame(r: np.ndarray, se: np.ndarray, prior: float, p: SizingParams) -> tuple[np.ndarray, float, float]:
     """Each measured radius weighed against the frame's own size: ``(radii, frame size, spread)``.
 
@@ -265,8 +325,10 @@ def grow_spheres(X: np.ndarray, d: np.ndarray, p: SizingParams) -> tuple[np.ndar
     return r, r >= r_max - step
 
 
-def size_berries(berries: Berries, frame, params) -> tuple[Berries, SizingInfo]:
-    """The berries with their sizes (``params.sizing``); ``frame`` gives the colour image."""
+def size_berries(berries: Berries, frame, params, depth_m: np.ndarray | None = None, depth_cam=None
+                 ) -> tuple[Berries, SizingInfo]:
+    """The berries with their sizes (``params.sizing``); ``frame`` gives the colour image, and
+    ``depth_m`` / ``depth_cam`` (the filtered depth and its camera) the depth for ``depth``."""
     p: SizingParams = params.sizing
     prior = params.berry.prior_radius_mm * 1e-3
     n = len(berries)
@@ -279,6 +341,13 @@ def size_berries(berries: Berries, frame, params) -> tuple[Berries, SizingInfo]:
         src = np.where(at_max, "prior", "grown")
         r = np.where(at_max, prior, r)
         return resized(berries, r, src), SizingInfo(p.method, 0, float("nan"), float("nan"), _count(src))
+    if p.method == "depth":
+        if depth_m is None or depth_cam is None:
+            raise ValueError("sizing.method depth needs the frame's depth")
+        meas, se = depth_sphere_radii(X, depth_m, depth_cam, p, prior)
+        r, mu, spread = weigh_to_frame(meas, se, prior, p)
+        src = np.where(np.isfinite(meas), "depth", "prior" if not np.isfinite(mu) else "bunch")
+        return resized(berries, r, src), SizingInfo(p.method, 0, mu * 1e3, spread * 1e3, _count(src))
     calib = frame.calibration
     expected = projected_radius_px(np.full(n, prior), X, calib)
     red = sizing_reduction(expected, p.min_radius_px)
