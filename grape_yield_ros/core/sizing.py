@@ -234,7 +234,8 @@ def depth_sphere_radii(X: np.ndarray, depth_m: np.ndarray, cam, p: SizingParams,
     fitted (Gauss-Newton) by ``z = z0 + r - sqrt(r^2 - rho^2) + b rho`` (``rho`` the lateral
     distance from the apex, m): the sphere's cap, plus a ToF scattering bias that is zero at the
     apex and grows towards the rim (it reads the rim long; left out, it reads as extra curvature
-    and makes every berry small)."""
+    and makes every berry small). The cap must span the window: radii below 1.05 times it (5.1 mm
+    for a 7 mm prior and the default 0.7) are read as that limit."""
     from .registration import project
 
     n = len(X)
