@@ -77,6 +77,10 @@ def score_frame(det_uv: np.ndarray, truth_frame: dict, *, min_visible: float = 0
     the depth optical frame ``det_xyz`` (N, 3) m, NaN rows unknown) against its truth."""
     m, counted, n_det = match_frame(det_uv, truth_frame, min_visible=min_visible, match_factor=match_factor,
                                     det_xyz=det_xyz, depth_gate_radii=depth_gate_radii)
+    return _score(truth_frame, m, counted, n_det)
+
+
+def _score(truth_frame: dict, m: dict[int, int], counted: np.ndarray, n_det: int) -> FrameScore:
     tp = sum(1 for j in m.values() if counted[j])
     return FrameScore(int(truth_frame["frame"]), int(counted.sum()), n_det, tp, n_det - len(m), len(m) - tp)
 
@@ -247,8 +251,8 @@ def evaluate(out_dir, truth_path, *, frame_offset: int = 0, min_visible: float =
         if k not in processed:
             continue
         det = dets.get(k, np.zeros((0, 6)))
-        scores.append(score_frame(det[:, :2], tf, min_visible=min_visible, det_xyz=det[:, 2:5]))
-        m, counted, _ = match_frame(det[:, :2], tf, min_visible=min_visible, det_xyz=det[:, 2:5])
+        m, counted, n_det = match_frame(det[:, :2], tf, min_visible=min_visible, det_xyz=det[:, 2:5])
+        scores.append(_score(tf, m, counted, n_det))
         sizes.append(size_records(det[np.all(np.isfinite(det[:, :2]), axis=1)], tf, m, counted))
     # the bag's distinct berries (each counted once over the frames that show it) against the truth's
     frames = {int(tf["frame"]) + frame_offset for tf in truth["frames"]}

@@ -37,11 +37,11 @@ def test_edge_radii_find_the_silhouette_of_packed_berries():
     img = _shaded_berries(220, 220, discs)
     uv = np.array([[101.5, 99.0], [158, 100], [100, 157]])   # the first detection off its centre
     prior = np.array([33.0, 33.0, 33.0])                       # the prior radius: 10-20 % too large
-    r, se, used, off = edge_radii(img, uv, prior, SizingParams())
+    r, se, used = edge_radii(img, uv, prior, SizingParams())
     np.testing.assert_allclose(r, [30, 29, 28], rtol=0.03)
     assert np.all(se < 1.0) and np.all(used >= SizingParams().min_rays)
     # nothing there (a flat patch): no size
-    r, _, _, _ = edge_radii(np.full((100, 100), 90.0, np.float32), np.array([[50.0, 50.0]]), np.array([20.0]),
+    r, _, _ = edge_radii(np.full((100, 100), 90.0, np.float32), np.array([[50.0, 50.0]]), np.array([20.0]),
                          SizingParams())
     assert np.isnan(r[0])
 

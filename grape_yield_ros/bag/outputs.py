@@ -52,6 +52,7 @@ class ResultWriter:
 
             self.bag = OutputBagWriter(self.out / "output.mcap", overwrite=True)
         self._closed = False
+        self._totals: dict | None = None       # fixed by close()
 
     def add_frame(self, frame_index: int, stamp_ns: int, berries: Berries, figures: YieldFigures,
                   messages: list[tuple[str, str, object]] = (), extra: dict | None = None) -> None:
@@ -77,6 +78,8 @@ class ResultWriter:
         that show one bunch (registered onto each other, :mod:`..core.views`) give its distinct berries,
         not the sum of its views; ``views`` says which frames were taken as one bunch, and
         ``frames_sum`` what summing the frames would give."""
+        if self._totals is not None:
+            return self._totals
         n = [f["berry_count"] for f in self.frames]
         radii = [f["mean_radius_mm"] for f in self.frames if f["mean_radius_mm"] is not None]
         frames_sum = {"berry_count": int(sum(n)), "volume_ml": round(float(sum(f["volume_ml"] for f in self.frames)), 4),
@@ -114,7 +117,8 @@ class ResultWriter:
         os.replace(self._csv_tmp, self.out / "berries.csv")
         if self.bag is not None:
             self.bag.close()
-        summary = {"frames": self.frames, "totals": self.totals(), "config": self.config,
+        self._totals = self.totals()
+        summary = {"frames": self.frames, "totals": self._totals, "config": self.config,
                    "versions": self.versions, **(extra or {})}
         if error:
             summary["error"] = error

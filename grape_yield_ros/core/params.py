@@ -465,9 +465,8 @@ class ViewsParams(StageParams):
                                           "turntable step, a rover's turn between frames); unrelated bunches align "
                                           "at any angle", lo=0.0, hi=180.0, unit="deg")
     min_overlap: float = param(0.45, "a frame shows the bunch of the frame before when this share of the smaller "
-                                     "berry set lands on the other's berries (two unrelated bunches, aligned as "
-                                     "well as they go, reach about a third: a disc of 0.6 radii around each berry "
-                                     "covers 28 % of a packed bunch's face)", lo=0.0, hi=1.0)
+                                     "berry set lands on the other's berries (by chance alone a disc of 0.6 radii "
+                                     "around each berry covers 28 % of a packed bunch's face)", lo=0.0, hi=1.0)
     min_berries: int = param(8, "fewer berries than this cannot be registered: such frames in the same place as "
                                 "the frame before overlap it unresolved (its group keeps its largest frame)",
                              lo=3, hi=1000)

@@ -16,10 +16,10 @@ Methods (``sizing.method``):
   berries, the paper's Hough circle (below, on a small crop) is a second reading: where the two
   agree (``hough_agree``) their mean is taken. The pixel radius turns into millimetres through
   the surface point's depth in the colour camera (a sphere of radius r whose centre lies at
-  depth z looks r f / z pixels wide). Each measured size is then weighed against the frame's own berry size (the
-  median of its measured sizes, spread = their MAD less the measurement noise: an empirical
-  Bayes estimate, so the noise and the bunch's size both come from the frame itself): a
-  precise measurement keeps its value, a poor one (a half-hidden berry, a blurred image)
+  depth z looks r f / z pixels wide). Each measured size is then weighed against the frame's
+  own berry size (the median of its measured sizes, spread = their MAD less the measurement
+  noise: an empirical Bayes estimate, so the noise and the bunch's size both come from the
+  frame itself): a precise measurement keeps its value, a poor one (a half-hidden berry, a blurred image)
   moves towards the bunch's size. Size source ``colour``; a berry with no usable edge takes
   the frame's size (``bunch``), or the prior where the frame has too few (``prior``).
 * ``hough``: the paper's s.5.1, for comparison: a crop around each berry (the paper's
@@ -129,15 +129,14 @@ def _rays(grey: np.ndarray, uv: np.ndarray, r_px: np.ndarray, lo: float, hi: flo
 
 
 def edge_radii(grey: np.ndarray, uv: np.ndarray, r_px: np.ndarray, p: SizingParams
-               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Silhouette radius of each berry in ``grey`` (float32, blurred) pixels: ``(radius, standard
-    error, rays used, centre offset (N, 2))``; NaN radius where fewer than ``min_rays`` rays agree
-    on a circle.
+    error, rays used)``; NaN radius where fewer than ``min_rays`` rays agree on a circle.
 
     ``uv`` the berries' centres and ``r_px`` their prior projected radii, in ``grey``'s pixels."""
     n = len(uv)
     if n == 0:
-        return np.zeros(0), np.zeros(0), np.zeros(0, dtype=int), np.zeros((0, 2))
+        return np.zeros(0), np.zeros(0), np.zeros(0, dtype=int)
     # radial sampling at about half a pixel, at least 16 steps over the search range
     n_rad = int(np.clip(np.ceil(2.0 * (p.search_hi - p.search_lo) * np.median(r_px)), 16, 96))
     I, rad, ang = _rays(grey, uv, r_px, p.search_lo, p.search_hi, p.rays, n_rad)
@@ -187,7 +186,7 @@ def edge_radii(grey: np.ndarray, uv: np.ndarray, r_px: np.ndarray, p: SizingPara
         se[fit] = sig / np.sqrt(np.maximum(used[fit] - 3, 1))
     # a circle whose centre left the berry, or whose radius left the search range, found another edge
     bad = (used < p.min_rays) | (np.hypot(cx, cy) > 0.5 * r_px) | (rc < p.search_lo * r_px) | (rc > p.search_hi * r_px)
-    return np.where(bad, np.nan, rc), np.where(bad, np.nan, se), used, np.column_stack([cx, cy])
+    return np.where(bad, np.nan, rc), np.where(bad, np.nan, se), used
 
 
 def hough_radii(grey_u8: np.ndarray, uv: np.ndarray, r_px: np.ndarray, p: SizingParams) -> np.ndarray:
@@ -353,7 +352,7 @@ def size_berries(berries: Berries, frame, params, depth_m: np.ndarray | None = N
     expected = projected_radius_px(np.full(n, prior), X, calib)
     red = sizing_reduction(expected, p.min_radius_px)
     # an image already decoded at this or a finer reduction (for YOLO) costs nothing more
-    red = max([r for r in getattr(frame, "_decoded", {}) if r <= red] or [red])
+    red = max([r for r in frame.decoded_reductions if r <= red] or [red])
     img = frame.color_image(red)
     scale = np.array([img.shape[1] / calib.color.width, img.shape[0] / calib.color.height])
     uv = (berries.uv_color + 0.5) * scale - 0.5
@@ -367,12 +366,12 @@ def size_berries(berries: Berries, frame, params, depth_m: np.ndarray | None = N
         # blur of about a thirtieth of a berry: enough against JPEG noise, not enough to move the edge
         sigma = float(np.clip(np.median(r_px[fin]) / 30.0, 0.5, 2.0)) if fin.any() else 1.0
         g = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), sigma)
-        meas_px[fin], se_px[fin], _, _ = edge_radii(g, uv[fin], r_px[fin], p)
+        meas_px[fin], se_px[fin], _ = edge_radii(g, uv[fin], r_px[fin], p)
         # second pass at the frame's own scale: the search range follows the bunch's berries, not the prior
         ok = np.isfinite(meas_px)
         if ok.sum() >= p.min_berries:
             ratio = float(np.median(meas_px[ok] / r_px[ok]))
-            meas_px[fin], se_px[fin], _, _ = edge_radii(g, uv[fin], r_px[fin] * ratio, p)
+            meas_px[fin], se_px[fin], _ = edge_radii(g, uv[fin], r_px[fin] * ratio, p)
         else:
             ratio = 1.0
         if p.with_hough:

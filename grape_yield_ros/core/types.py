@@ -225,6 +225,11 @@ class Frame:
         self._decoded[reduction] = img
         return img
 
+    @property
+    def decoded_reductions(self) -> tuple[int, ...]:
+        """The reductions the colour image is already decoded at (cached by :meth:`color_image`)."""
+        return tuple(self._decoded)
+
     def replace(self, **changes) -> "Frame":
         """A shallow copy with some fields changed (decode cache dropped)."""
         changes.setdefault("_decoded", {})

@@ -3,10 +3,11 @@
 A turntable (lab) bag shows one bunch from many angles; a rover sees a bunch in several
 successive frames. Summing the frames would count each berry once per view. Here each
 frame's berry centres (3D, camera frame) are registered onto the frame before it by a
-rigid transform (trimmed point-to-point ICP on the centres, :func:`register`): a frame whose berries, once aligned, mostly land on berries already seen
-(``views.min_overlap`` of the smaller set within ``views.match_radii`` berry radii), turned by
-no more than ``views.max_rotation_deg``, shows the same bunch. Its berries that land on a known berry are that berry again (its size is
-averaged over its views); the others are new. A frame that registers onto no earlier view
+rigid transform (trimmed point-to-point ICP on the centres, :func:`register`): a frame whose
+berries, once aligned, mostly land on berries already seen (``views.min_overlap`` of the
+smaller set within ``views.match_radii`` berry radii), turned by no more than
+``views.max_rotation_deg``, shows the same bunch. Its berries that land on a known berry are
+that berry again (its size is averaged over its views); the others are new. A frame that registers onto no earlier view
 starts a new group (another bunch).
 
 The bag's totals are the distinct berries of all groups. Where consecutive frames share the
