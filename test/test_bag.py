@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from grape_yield_ros.bag import profiles as P
-from grape_yield_ros.bag.assembler import extrinsics_from_tf
+from grape_yield_ros.messages import profiles as P
+from grape_yield_ros.messages.assembler import extrinsics_from_tf
 from grape_yield_ros.bag.reader import FrameReader, detect_profile
 from grape_yield_ros.bag.writer import InputBagWriter, OutputBagWriter
 from grape_yield_ros.core import units
@@ -18,7 +18,7 @@ from grape_yield_ros.core.image import encode_jpeg
 from grape_yield_ros.core.params import IngestParams
 from grape_yield_ros.core.types import Calibration, CameraModel
 from grape_yield_ros.errors import BagError, CalibrationError
-from grape_yield_ros.ros import conversions as cv
+from grape_yield_ros.messages import conversions as cv
 
 T0 = 1_633_012_345_000_000_000
 
@@ -193,7 +193,7 @@ def test_input_bag_decodes_with_mcap_ros2(tmp_path, container):
 
 def test_output_bag_every_message_decodes(tmp_path):
     """output.mcap: grape_yield_msgs, MarkerArray, PointCloud2, Image, tf - all via mcap-ros2-support."""
-    from grape_yield_ros.bag.typestore import get_typestore
+    from grape_yield_ros.messages.typestore import get_typestore
 
     t = cv.rosbags_types()
     rng = np.random.default_rng(14)

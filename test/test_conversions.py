@@ -9,7 +9,7 @@ import pytest
 
 from grape_yield_ros.core.types import CameraModel
 from grape_yield_ros.errors import CalibrationError, ConversionError
-from grape_yield_ros.ros import conversions as cv
+from grape_yield_ros.messages import conversions as cv
 
 BACKENDS = ["rosbags", "rclpy"]
 
@@ -335,7 +335,7 @@ def test_types_provider_fills_defaults_and_refuses_unknown_fields():
         t.new("sensor_msgs/msg/CameraInfo", k=[1, 2, 3])
     assert e.value.field == "k"
     # a rosbags message built here serialises (all fields present, right dtypes)
-    from grape_yield_ros.bag.typestore import get_typestore
+    from grape_yield_ros.messages.typestore import get_typestore
 
     ts = get_typestore()
     for typ in ("visualization_msgs/msg/MarkerArray", "grape_yield_msgs/msg/YieldEstimate",

@@ -4,7 +4,7 @@ One publisher process and one subscriber process (test/interfaces_peer.py) excha
 each of grape_yield_msgs' types and tf2_msgs/msg/TFMessage; every field must survive, and the type
 hash rclpy reports for each topic (the publisher's own, and the one the subscriber discovered over
 DDS) must equal the hash rosbags computes from the same .msg text, so bags written with
-:func:`grape_yield_ros.bag.typestore.get_typestore` and live topics agree.
+:func:`grape_yield_ros.messages.typestore.get_typestore` and live topics agree.
 """
 
 from __future__ import annotations
@@ -123,7 +123,7 @@ def test_samples_are_not_trivial(exchange):
 
 @pytest.mark.parametrize("name", TYPES)
 def test_type_hash_matches_rosbags(exchange, name):
-    from grape_yield_ros.bag.typestore import get_typestore
+    from grape_yield_ros.messages.typestore import get_typestore
 
     expected = get_typestore().hash_rihs01(name)
     assert expected.startswith("RIHS01_")

@@ -13,7 +13,7 @@ from synthbag import write_note10_bag
 def _bag_messages(path):
     from rosbags.highlevel import AnyReader
 
-    from grape_yield_ros.bag.typestore import get_typestore
+    from grape_yield_ros.messages.typestore import get_typestore
 
     ts = get_typestore()
     with AnyReader([path], default_typestore=ts) as r:
@@ -30,7 +30,7 @@ def test_points_node_matches_offline_cloud(tmp_path, dds_environ, dds_env):
     from grape_yield_ros.core.params import PipelineParams
     from grape_yield_ros.core.pipeline import frame_cloud
     from grape_yield_ros.core.registration import Registration
-    from grape_yield_ros.ros.conversions import cloud_to_array, convert_message, rclpy_types
+    from grape_yield_ros.messages.conversions import cloud_to_array, convert_message, rclpy_types
     from grape_yield_ros.ros.frame_node import RESULT_QOS, TF_STATIC_QOS
 
     bag = tmp_path / "grid.mcap"

@@ -47,8 +47,8 @@ from typing import Any, Iterator
 
 from ..core.params import IngestParams
 from ..errors import BagError, CalibrationError
-from . import profiles as P
-from .assembler import CalibrationCollector, FrameAssembler
+from ..messages import profiles as P
+from ..messages.assembler import CalibrationCollector, FrameAssembler
 
 log = logging.getLogger(__name__)
 
@@ -364,6 +364,6 @@ class FrameReader:
 
 
 def _typestore():
-    from .typestore import get_typestore
+    from ..messages.typestore import get_typestore
 
     return get_typestore()

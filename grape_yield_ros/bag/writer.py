@@ -2,7 +2,7 @@
 ``output.mcap`` (:class:`OutputBagWriter`).
 
 Both write ROS 2 CDR messages serialised by the project type store
-(:func:`~grape_yield_ros.bag.typestore.get_typestore`, Kilted + grape_yield_msgs) into
+(:func:`~grape_yield_ros.messages.typestore.get_typestore`, Kilted + grape_yield_msgs) into
 MCAP, each channel's schema being the ``ros2msg`` text with every dependent
 definition concatenated (``====`` / ``MSG: pkg/Name`` blocks), so that independent
 readers (``mcap`` + ``mcap-ros2-support``, Foxglove, ``ros2 bag``) decode every
@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import BagError, ConversionError, ParameterError
-from . import profiles as P
+from ..messages import profiles as P
 
 # ------------------------------------------------------------------------------------------
 # QoS
@@ -221,7 +221,7 @@ class _BagWriterBase:
     """Topic registry + serialisation over a sink. Use as a context manager."""
 
     def __init__(self, path, *, overwrite: bool, compression: str | None):
-        from .typestore import get_typestore
+        from ..messages.typestore import get_typestore
 
         self.path = Path(path)
         self.typestore = get_typestore()
@@ -298,8 +298,8 @@ class OutputBagWriter(_BagWriterBase):
     replaced atomically on close (``overwrite=True`` by default, since ``process``
     reruns into the same folder). ``compression``: 'zstd' (default) or None.
     ``.write(topic, msgtype, msg, stamp_ns)`` with a rosbags message object from
-    :func:`~grape_yield_ros.bag.typestore.get_typestore` (build them with
-    :mod:`grape_yield_ros.ros.conversions`, ``types=None``).
+    :func:`~grape_yield_ros.messages.typestore.get_typestore` (build them with
+    :mod:`grape_yield_ros.messages.conversions`, ``types=None``).
     """
 
     def __init__(self, path, *, overwrite: bool = True, compression: str | None = "zstd"):
@@ -307,7 +307,7 @@ class OutputBagWriter(_BagWriterBase):
 
     def write_tf_static(self, transforms: list, stamp_ns: int) -> None:
         """``/tf_static`` (transient local) from TransformStamped messages."""
-        from ..ros.conversions import make_tf_message
+        from ..messages.conversions import make_tf_message
 
         self.write(P.TF_STATIC_TOPIC, P.TF, make_tf_message(None, transforms), stamp_ns, transient_local=True)
 
@@ -361,14 +361,14 @@ class InputBagWriter(_BagWriterBase):
         if self._tf_written:
             return
         self._tf_written = True
-        from ..ros.conversions import make_tf_message
+        from ..messages.conversions import make_tf_message
 
         self.write(P.TF_STATIC_TOPIC, P.TF, make_tf_message(None, self.tf_transforms(stamp_ns)), stamp_ns,
                    transient_local=True)
 
     def tf_transforms(self, stamp_ns: int = 0) -> list:
         """The /tf_static TransformStamped list this writer puts in the bag (rosbags objects)."""
-        from ..ros.conversions import make_transform_stamped
+        from ..messages.conversions import make_transform_stamped
 
         cal, prof = self.calibration, self.profile
         if prof is P.NOTE10:
@@ -387,7 +387,7 @@ class InputBagWriter(_BagWriterBase):
                                        stamp_ns)]
 
     def _info(self, topic: str, model, frame: str, stamp_ns: int) -> None:
-        from ..ros.conversions import model_to_camera_info
+        from ..messages.conversions import model_to_camera_info
 
         self.write(topic, P.CAMERA_INFO, model_to_camera_info(None, model, stamp_ns=stamp_ns, frame_id=frame),
                    stamp_ns)
@@ -402,7 +402,7 @@ class InputBagWriter(_BagWriterBase):
         """Full-resolution colour at ``stamp_ns``: BGR uint8 (H, W, 3) or ready JPEG bytes
         (written unchanged), plus the colour CameraInfo with the same stamp."""
         from ..core.image import decode_compressed, sniff_format
-        from ..ros.conversions import bgr_to_image, bytes_to_compressed, compressed_size, numpy_to_compressed
+        from ..messages.conversions import bgr_to_image, bytes_to_compressed, compressed_size, numpy_to_compressed
 
         if (image_bgr is None) == (jpeg is None):
             raise ConversionError("write_color needs exactly one of image_bgr or jpeg", field="image_bgr",
@@ -441,7 +441,7 @@ class InputBagWriter(_BagWriterBase):
         uint16 -> ``/ir/image_raw`` mono16.
         """
         from ..core import units
-        from ..ros.conversions import numpy_to_image
+        from ..messages.conversions import numpy_to_image
 
         prof, cal = self.profile, self.calibration
         d = np.asarray(depth_m)
@@ -478,7 +478,7 @@ class InputBagWriter(_BagWriterBase):
 
     def write_fix(self, stamp_ns: int, latitude: float, longitude: float, altitude: float) -> None:
         """GPS fix (note10 ``/note10/fix``), degrees and metres."""
-        from ..ros.conversions import make_navsatfix
+        from ..messages.conversions import make_navsatfix
 
         if not self.profile.fix:
             raise ParameterError("fix", "write_fix", f"none: profile {self.profile.name} has no NavSatFix topic")
@@ -488,7 +488,7 @@ class InputBagWriter(_BagWriterBase):
 
     def write_imu(self, stamp_ns: int, linear_acceleration, angular_velocity=(0.0, 0.0, 0.0)) -> None:
         """IMU sample (m/s^2, rad/s) on the profile's imu topic; no orientation."""
-        from ..ros.conversions import make_imu
+        from ..messages.conversions import make_imu
 
         self._start(stamp_ns)
         self.write(self.profile.imu, P.IMU,

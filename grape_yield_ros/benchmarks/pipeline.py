@@ -20,8 +20,8 @@ SAMPLE = Path(__file__).resolve().parents[2] / "bags" / "note10_field.mcap"
 def figures(quick: bool) -> list[dict]:
     from ..bag.reader import FrameReader
     from ..core.pipeline import Pipeline
-    from ..ros.conversions import rosbags_types
-    from ..ros.results import result_messages
+    from ..messages.conversions import rosbags_types
+    from ..messages.results import result_messages
 
     if not SAMPLE.is_file():
         return []

@@ -186,7 +186,7 @@ def import_folder(folder, output, calibration, *, depth_size=(640, 480), utc_off
     import numpy as np
 
     from ..bag.writer import InputBagWriter
-    from ..ros.conversions import compressed_size
+    from ..messages.conversions import compressed_size
     from ..core.types import Calibration
     from ..core.units import decode_depth16
     from ..errors import BagError, CalibrationError, ConversionError

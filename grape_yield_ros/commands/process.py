@@ -41,8 +41,8 @@ def run(args) -> int:
     from ..core.params import PipelineParams, load_params_file
     from ..core.pipeline import Pipeline
     from ..errors import BagError
-    from ..ros.conversions import rosbags_types
-    from ..ros.results import result_messages
+    from ..messages.conversions import rosbags_types
+    from ..messages.results import result_messages
     from .progress import Progress
 
     log = logging.getLogger("grape-yield.process")

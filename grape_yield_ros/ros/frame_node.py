@@ -1,7 +1,7 @@
 """Base of the nodes that consume sensor frames (colour + depth + calibration).
 
 It subscribes to one profile's topics (contract section 1), feeds every message to the
-same :class:`~grape_yield_ros.bag.assembler.FrameAssembler` the bag reader uses, and
+same :class:`~grape_yield_ros.messages.assembler.FrameAssembler` the bag reader uses, and
 hands each completed :class:`~grape_yield_ros.core.types.Frame` to ``on_frame``. Image
 streams use sensor-data QoS, ``/tf_static`` transient-local; a bad message is logged
 and dropped, never fatal.
@@ -12,11 +12,11 @@ from __future__ import annotations
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data)
 
-from ..bag import profiles as P
-from ..bag.assembler import FrameAssembler
+from ..messages import profiles as P
+from ..messages.assembler import FrameAssembler
 from ..core.params import IngestParams
 from ..errors import GrapeYieldError
-from .conversions import rclpy_types
+from ..messages.conversions import rclpy_types
 from .params import NodeParams
 
 TF_STATIC_QOS = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,

@@ -15,7 +15,7 @@ from ..core.depth_filter import filter_frame
 from ..core.params import DepthFilterParams, RegistrationParams
 from ..core.pipeline import RegistrationCache, frame_cloud
 from .frame_node import RESULT_QOS, FrameNode, spin_node
-from .results import TOPIC_FILTERED, TOPIC_POINTS, cloud_msg, filtered_depth_msg
+from ..messages.results import TOPIC_FILTERED, TOPIC_POINTS, cloud_msg, filtered_depth_msg
 
 
 class PointsNode(FrameNode):

@@ -16,7 +16,7 @@ Builders take a :class:`MessageTypes` (``types``) that hands out message classes
 by their ROS name (``"sensor_msgs/msg/Image"``):
 
 * :func:`rosbags_types` (the default when ``types`` is None): classes from
-  :func:`grape_yield_ros.bag.typestore.get_typestore`, for bags.
+  :func:`grape_yield_ros.messages.typestore.get_typestore`, for bags.
 * :func:`rclpy_types`: the rclpy classes (``sensor_msgs.msg.Image``), for nodes.
 
 The two differ: rosbags classes are dataclasses that need *every* field as a
@@ -80,7 +80,7 @@ class MessageTypes:
         if backend not in ("rosbags", "rclpy"):
             raise ConversionError(f"unknown message backend {backend!r}", field="backend", value=backend)
         if typestore is None:
-            from ..bag.typestore import get_typestore
+            from .typestore import get_typestore
 
             typestore = get_typestore()
         self.backend = backend

@@ -40,7 +40,7 @@ _SIDE_STREAM_TOL_NS = 1_000_000_000  # GPS / IMU attached to a frame when within
 
 def stamp_ns(msg, fallback_ns: int | None = None) -> int:
     """The header stamp in ns; a zero stamp falls back to ``fallback_ns`` (log/receive time)."""
-    from ..ros.conversions import stamp_to_ns
+    from .conversions import stamp_to_ns
 
     s = stamp_to_ns(msg.header.stamp)
     return int(fallback_ns) if s == 0 and fallback_ns is not None else s
@@ -53,7 +53,7 @@ def extrinsics_from_tf(transforms, depth_frame: str, color_frame: str, where: st
     ``inv(root_T_color) @ root_T_depth``; works for a direct pair, a common parent
     or any longer chain. CalibrationError if the frames are not joined.
     """
-    from ..ros.conversions import transform_to_matrix
+    from .conversions import transform_to_matrix
 
     if depth_frame == color_frame:
         return np.eye(4)
@@ -131,7 +131,7 @@ class CalibrationCollector:
         if self._built is not None:
             return self._built
         from ..core.types import Calibration
-        from ..ros.conversions import camera_info_to_model
+        from .conversions import camera_info_to_model
 
         if self.color is None or self.depth is None:
             raise self.missing_error()
@@ -145,7 +145,7 @@ class CalibrationCollector:
 def decode_depth(msg) -> np.ndarray:
     """Depth Image (16UC1 mm or 32FC1 m) -> float32 metres, NaN invalid."""
     from ..core import units
-    from ..ros.conversions import image_to_numpy
+    from .conversions import image_to_numpy
 
     enc = msg.encoding
     if enc in ("16UC1", "mono16"):
@@ -158,7 +158,7 @@ def decode_depth(msg) -> np.ndarray:
 def decode_confidence(msg) -> np.ndarray:
     """mono8 confidence Image -> float32 0..1."""
     from ..core import units
-    from ..ros.conversions import image_to_numpy
+    from .conversions import image_to_numpy
 
     a = image_to_numpy(msg)
     if a.dtype != np.uint8 or a.ndim != 2:
@@ -169,7 +169,7 @@ def decode_confidence(msg) -> np.ndarray:
 
 def decode_ir(msg) -> np.ndarray:
     """mono16 active-IR Image -> uint16 (H, W) (a copy)."""
-    from ..ros.conversions import image_to_numpy
+    from .conversions import image_to_numpy
 
     a = image_to_numpy(msg)
     if a.dtype != np.uint16 or a.ndim != 2:
@@ -358,7 +358,7 @@ class FrameAssembler:
     def _make_frame(self, pair):
         """The Frame of a decided pair; None (counted) when ``strict_aux`` and its aux image was lost."""
         from ..core.types import Frame
-        from ..ros.conversions import compressed_bytes, compressed_format, image_to_bgr
+        from .conversions import compressed_bytes, compressed_format, image_to_bgr
 
         ds, d, cs, cmsg = pair
         st, cal = self.stats, self.calibration
