@@ -138,7 +138,8 @@ def run(step: str, cmd: list[str], *, verbose: bool, cwd: Path | None = None, en
 
 # ----------------------------------------------------------------------------------------------- check
 # CMake packages the interface build needs; their exported dependencies are followed from here.
-CMAKE_ROOTS = ("ament_cmake", "rosidl_default_generators", "rosidl_default_runtime", "std_msgs", "geometry_msgs")
+CMAKE_ROOTS = ("ament_cmake", "rosidl_default_generators", "rosidl_default_runtime", "std_msgs", "geometry_msgs",
+               "sensor_msgs")
 _NOT_ROS = {"Python3", "PythonExtra", "Threads", "PkgConfig", "OpenSSL", "TinyXML2", "tinyxml2", "yaml"}
 
 

@@ -109,17 +109,18 @@ def depth_fill(centres: np.ndarray, sizes: np.ndarray, depth_m: np.ndarray, reg:
     return (cells[qi[..., 1], qi[..., 0]] & inside).mean(axis=1)
 
 
-def snapped_yolo_berries(det, peaks, reg: Registration, prior_radius_m: float, params: SnapParams
-                         ) -> tuple[Berries, int]:
+def snapped_yolo_berries(det, depth: np.ndarray, sm: np.ndarray, reg: Registration, prior_radius_m: float,
+                         params: SnapParams) -> tuple[Berries, int]:
     """YOLO ``berry`` boxes -> berry spheres on the depth: box centre -> depth pixel (reverse
     mapping; where none, the nearest valid depth pixel in the box's inner half) -> snapped to its
     peak -> 3D surface point -> centre one prior radius behind (eq. 9-10). Source ``yolo``,
-    score the box's. Returns (berries, boxes left out: no depth, or no berry's size there)."""
+    score the box's. ``depth``: the confidence-filtered depth (H, W) float32 m, NaN removed;
+    ``sm``: its ``peaks.smooth_px`` mean (:func:`.depth_berries.smooth_depth`). Returns
+    (berries, boxes left out: no depth, or no berry's size there)."""
     b = det.of_class("berry")
     n = len(b)
     if n == 0:
         return Berries(), 0
-    depth = peaks.filtered_depth
     c = b.centres
     duv = reg.color_to_depth(c, depth)
     filled = depth_fill(c, b.sizes, depth, reg) >= params.min_depth_fill
@@ -140,7 +141,6 @@ def snapped_yolo_berries(det, peaks, reg: Registration, prior_radius_m: float, p
         duv[idx[has]] = got[np.arange(len(idx))[has], first[has]]
     duv[~filled] = np.nan
     fin = np.all(np.isfinite(duv), axis=1)
-    sm = peaks.smoothed_depth
     if params.enabled:
         # the apex of a berry lies inside its own box: never travel further than the box's half
         # size (in depth pixels), nor the paper's 15 px

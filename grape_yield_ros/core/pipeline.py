@@ -17,6 +17,7 @@ import numpy as np
 from .berries import Berries, YieldFigures, yield_figures
 from .fusion import fuse, merge_converged, snapped_yolo_berries
 from .depth_berries import DepthBerryDetector, DepthPeaks, berries_from_peaks
+from .depth_filter import smooth_depth
 from .params import PipelineParams
 from .registration import Registration
 from .sizing import size_berries
@@ -140,56 +141,107 @@ class Pipeline:
         det.xyxy = det.xyxy * np.array([W / img.shape[1], H / img.shape[0]] * 2)
         return det
 
+    # -- the stages, one call each (the nodes of the graph call these; process() chains them) -------
+    @property
+    def prior_radius_m(self) -> float:
+        return self.params.berry.prior_radius_mm / 1000.0
+
+    def depth_stage(self, frame: Frame) -> DepthPeaks:
+        """Confidence filter, peaks, edge filter, autoencoder, 3D (:class:`.DepthBerryDetector`)."""
+        return self.depth.detect(frame)
+
+    def depth_berries(self, peaks: DepthPeaks) -> Berries:
+        """The depth berries: a sphere of the prior radius behind each kept peak (eq. 9-10)."""
+        return berries_from_peaks(peaks, self.prior_radius_m)
+
+    def colour_detections(self, frame: Frame, depth_m: np.ndarray) -> tuple[object, list[str]]:
+        """(YOLO boxes or None, warnings): None where this detector runs no YOLO, where the frame has
+        no colour, or where its colour does not decode (said in the warnings)."""
+        from ..errors import ConversionError
+
+        if self.yolo is None or (frame.color is None and frame.color_compressed is None):
+            return None, []
+        try:
+            return self.detect_colour(frame, depth_m), []
+        except ConversionError as exc:
+            return None, [f"colour image not decoded ({exc}): no YOLO berries in this frame"]
+
+    def combine(self, frame: Frame, det, depth_m: np.ndarray, depth_berries: Berries,
+                smoothed_m: np.ndarray | None = None) -> Berries:
+        """The frame's berries before sizing, by ``detector``: YOLO boxes snapped to the depth and
+        merged where they converged (``yolo``), those and the depth berries as one set (``fused``),
+        or the depth berries (``peaks``; also ``fused`` where ``det`` is None: no colour to see).
+        ``depth_m``: the filtered depth; ``smoothed_m``: its ``peaks.smooth_px`` mean (made here
+        when not given)."""
+        R = self.prior_radius_m
+        if det is None:
+            return Berries() if self.detector == "yolo" else depth_berries
+        if smoothed_m is None:
+            smoothed_m = smooth_depth(depth_m, self.params.peaks.smooth_px)
+        berries, _ = snapped_yolo_berries(det, depth_m, smoothed_m, self.registration(frame.calibration), R,
+                                          self.params.snapping)
+        berries = merge_converged(berries, R, self.params.fusion)
+        if self.detector == "fused":
+            berries = fuse(berries, depth_berries, R, self.params.fusion)
+        return berries
+
+    def size(self, berries: Berries, frame: Frame, depth_m: np.ndarray) -> tuple[Berries, object, list[str]]:
+        """(sized berries, :class:`.sizing.SizingInfo` or None, warnings), by ``sizing.method``. A
+        method that reads the colour leaves the prior where the frame's colour is missing or does
+        not decode (said in the warnings)."""
+        from ..errors import ConversionError
+
+        has_colour = frame.color is not None or frame.color_compressed is not None
+        if not len(berries) or not (has_colour or self.params.sizing.method in ("depth", "grown", "prior")):
+            return berries, None, []
+        try:
+            sized, info = size_berries(berries, frame, self.params, depth_m,
+                                       self.registration(frame.calibration).depth_camera(depth_m.shape))
+            return sized, info, []
+        except ConversionError as exc:
+            return berries, None, [f"colour image not decoded ({exc}): berries keep the prior radius"]
+
+    def figures(self, berries: Berries) -> YieldFigures:
+        return yield_figures(berries, self.params.sections["yield"].berry_density_g_per_ml)
+
+    def cloud_of(self, frame: Frame, depth_m: np.ndarray) -> tuple[tuple | None, list[str]]:
+        """(the coloured cloud or None, warnings): None without colour, or where it does not decode."""
+        from ..errors import ConversionError
+
+        if frame.color is None and frame.color_compressed is None:
+            return None, []
+        try:
+            return frame_cloud(frame, depth_m, self.registration(frame.calibration),
+                               self.params.registration.cloud_color_reduction), []
+        except ConversionError as exc:
+            return None, [f"colour image not decoded ({exc}): no coloured cloud"]
+
     def process(self, frame: Frame) -> FrameResult:
         """One frame through the stages. A colour image that cannot be decoded does not stop the
         frame: it is reported in ``warnings``, and the frame goes on with its depth (``fused``:
         the depth berries; ``yolo``: none; no coloured cloud)."""
-        from ..errors import ConversionError
-
         t0 = time.perf_counter()
-        peaks = self.depth.detect(frame)
+        peaks = self.depth_stage(frame)
+        depth = peaks.filtered_depth
         t_depth = time.perf_counter()
-        R = self.params.berry.prior_radius_mm / 1000.0
-        extra, det, warnings = {}, None, []
-        has_colour = frame.color is not None or frame.color_compressed is not None
-        if self.yolo is not None and has_colour:
-            ty = time.perf_counter()
-            try:
-                det = self.detect_colour(frame, peaks.filtered_depth)
-            except ConversionError as exc:
-                warnings.append(f"colour image not decoded ({exc}): no YOLO berries in this frame")
-                has_colour = False
-            extra = {"yolo": 1e3 * (time.perf_counter() - ty)}
-        if det is not None:
-            berries, _ = snapped_yolo_berries(det, peaks, self.registration(frame.calibration), R,
-                                              self.params.snapping)
-            berries = merge_converged(berries, R, self.params.fusion)
-            if self.detector == "fused":
-                berries = fuse(berries, berries_from_peaks(peaks, R), R, self.params.fusion)
-        elif self.yolo is not None and self.detector != "fused":
-            berries = Berries()        # nothing for YOLO to see
-        else:
-            berries = berries_from_peaks(peaks, R)   # peaks; or fused where there is no colour to see
+        det, warnings = self.colour_detections(frame, depth)
+        t_yolo = time.perf_counter()
+        extra = {"yolo": 1e3 * (t_yolo - t_depth)} if self.yolo is not None else {}
+        if warnings:   # the colour does not decode: nothing later reads it
+            frame = frame.replace(color=None, color_compressed=None)
+        berries = self.combine(frame, det, depth, self.depth_berries(peaks), peaks.smoothed_depth)
         t_size = time.perf_counter()
-        sizing = None
-        if len(berries) and (has_colour or self.params.sizing.method in ("depth", "grown", "prior")):
-            try:
-                depth = peaks.filtered_depth
-                berries, sizing = size_berries(berries, frame, self.params, depth,
-                                               self.registration(frame.calibration).depth_camera(depth.shape))
-            except ConversionError as exc:
-                warnings.append(f"colour image not decoded ({exc}): berries keep the prior radius")
-                has_colour = False
+        berries, sizing, w = self.size(berries, frame, depth)
+        if w:
+            warnings += w
+            frame = frame.replace(color=None, color_compressed=None)
         t_sized = time.perf_counter()
-        figures = yield_figures(berries, self.params.sections["yield"].berry_density_g_per_ml)
+        figures = self.figures(berries)
         t1 = time.perf_counter()
         cloud = None
-        if self.cloud and has_colour:
-            try:
-                cloud = frame_cloud(frame, peaks.filtered_depth, self.registration(frame.calibration),
-                                    self.params.registration.cloud_color_reduction)
-            except ConversionError as exc:
-                warnings.append(f"colour image not decoded ({exc}): no coloured cloud")
+        if self.cloud:
+            cloud, w = self.cloud_of(frame, depth)
+            warnings += w
         t2 = time.perf_counter()
         timings = {**peaks.timings_ms, **extra, "depth_stage": 1e3 * (t_depth - t0), "berries": 1e3 * (t1 - t0),
                    "sizing": 1e3 * (t_sized - t_size),
