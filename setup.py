@@ -9,6 +9,13 @@ package_name = "grape_yield_ros"
 # One executable per ROS node (``ros2 run grape_yield_ros NODE``): name -> module:function.
 NODES = {
     "points_node": "grape_yield_ros.ros.points_node:main",
+    "ingest": "grape_yield_ros.ros.ingest_node:main",
+    "depth_peaks": "grape_yield_ros.ros.depth_peaks_node:main",
+    "registration": "grape_yield_ros.ros.registration_node:main",
+    "detector": "grape_yield_ros.ros.detector_node:main",
+    "snapping": "grape_yield_ros.ros.snapping_node:main",
+    "berry_model": "grape_yield_ros.ros.berry_model_node:main",
+    "yield": "grape_yield_ros.ros.yield_node:main",
 }
 
 setup(

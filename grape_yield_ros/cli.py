@@ -27,6 +27,8 @@ COMMANDS = (
     "params",
     "evaluate",
     "robustness",
+    "graph",
+    "replay",
 )
 
 

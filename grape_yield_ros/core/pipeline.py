@@ -105,11 +105,12 @@ class Pipeline:
     snapped to the depth peak it sits on) or ``"fused"`` (those and the depth berries as one
     set, :mod:`.fusion`).
     The autoencoder follows ``params.autoencoder`` (``enabled``, ``model_path``), the YOLO
-    model ``params.yolo``. ``cloud``: also build the coloured cloud.
+    model ``params.yolo`` (not loaded with ``load_yolo=False``: a stage that only combines boxes
+    found elsewhere). ``cloud``: also build the coloured cloud.
     """
 
     def __init__(self, params: PipelineParams | None = None, detector: str = "peaks",
-                 cloud: bool = True):
+                 cloud: bool = True, load_yolo: bool = True):
         from ..errors import GrapeYieldError
 
         if detector not in DETECTORS:
@@ -118,7 +119,7 @@ class Pipeline:
         self.detector = detector
         self.depth = DepthBerryDetector(self.params)
         self.yolo = None
-        if detector in ("yolo", "fused"):
+        if detector in ("yolo", "fused") and load_yolo:
             from .yolo import YoloDetector
             self.yolo = YoloDetector(self.params.yolo)
         self.cloud = cloud

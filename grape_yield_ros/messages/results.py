@@ -19,6 +19,11 @@ T_BERRIES = "grape_yield_msgs/msg/BerryArray"
 T_YIELD = "grape_yield_msgs/msg/YieldEstimate"
 T_DETECTIONS = "grape_yield_msgs/msg/BerryDetectionArray"
 
+#: class_id of BerryDetection (CLASS_BERRY, CLASS_BUNCH)
+DETECTION_CLASSES = ("berry", "bunch")
+
+#: the graph's namespace: the nodes publish relative names (``points``), the offline outputs the full ones
+NAMESPACE = "/grape"
 TOPIC_FILTERED = "/grape/depth/filtered"
 TOPIC_POINTS = "/grape/points"
 TOPIC_PEAKS = "/grape/peaks"
@@ -26,6 +31,15 @@ TOPIC_DETECTIONS = "/grape/detections"
 TOPIC_BERRIES = "/grape/berries"
 TOPIC_MARKERS = "/grape/berries/markers"
 TOPIC_YIELD = "/grape/yield"
+#: internal topics of the graph: the ingest node's frames, the depth berries, the berries before sizing
+TOPIC_FRAME = "/grape/frame"
+TOPIC_DEPTH_BERRIES = "/grape/berries/depth"
+TOPIC_SNAPPED = "/grape/berries/snapped"
+
+
+def relative(topic: str) -> str:
+    """``/grape/points`` -> ``points``: the name a node in the ``/grape`` namespace publishes."""
+    return topic[len(NAMESPACE) + 1:] if topic.startswith(NAMESPACE + "/") else topic
 
 
 def filtered_depth_msg(types, depth_m: np.ndarray, stamp_ns: int, frame_id: str):
@@ -64,15 +78,34 @@ def berries_msg(types, berries: Berries, stamp_ns: int, frame_id: str):
                            centre=t.new("geometry_msgs/msg/Point", x=x, y=y, z=z),
                            radius=float(berries.radius_m[i]), radius_rgb=float(berries.radius_rgb_m[i]),
                            u=float(berries.uv_color[i, 0]), v=float(berries.uv_color[i, 1]),
-                           score=float(berries.score[i]), source=SOURCE_CODE[str(berries.source[i])]))
+                           score=float(berries.score[i]), source=SOURCE_CODE[str(berries.source[i])],
+                           size_source=str(berries.size_source[i])))
     return t.new(T_BERRIES, header=cv.make_header(t, stamp_ns, frame_id), berries=items)
+
+
+def berries_from_msg(msg) -> Berries:
+    """grape_yield_msgs/BerryArray -> :class:`~grape_yield_ros.core.berries.Berries` (exact: every
+    field is float64 in the message)."""
+    bs = list(msg.berries)
+    names = {v: k for k, v in SOURCE_CODE.items()}
+    return Berries(np.array([[b.centre.x, b.centre.y, b.centre.z] for b in bs], dtype=np.float64).reshape(-1, 3),
+                   np.array([b.radius for b in bs], dtype=np.float64),
+                   np.array([[b.u, b.v] for b in bs], dtype=np.float64).reshape(-1, 2),
+                   np.array([b.score for b in bs], dtype=np.float64),
+                   np.array([names[int(b.source)] for b in bs], dtype="<U5"),
+                   np.array([b.radius_rgb for b in bs], dtype=np.float64),
+                   np.array([str(b.size_source) or "prior" for b in bs], dtype="<U6"))
 
 
 def detections_msg(types, det, width: int, height: int, stamp_ns: int, frame_id: str):
     """``/grape/detections``: grape_yield_msgs/BerryDetectionArray, boxes in full-resolution colour
-    pixels (centre and size), class BERRY or BUNCH; the colour image's stamp and frame."""
+    pixels (centre and size), class BERRY or BUNCH; the colour image's stamp and frame. ``det``
+    None (no colour image was seen): an empty array with ``image_width`` 0."""
     t = types
-    code = {"berry": 0, "bunch": 1}
+    if det is None:
+        return t.new(T_DETECTIONS, header=cv.make_header(t, stamp_ns, frame_id), image_width=0, image_height=0,
+                     detections=[])
+    code = {name: i for i, name in enumerate(DETECTION_CLASSES)}
     items = []
     for (x0, y0, x1, y1), c, s in zip(det.xyxy, det.cls, det.score):
         name = det.names[int(c)]
@@ -82,6 +115,22 @@ def detections_msg(types, det, width: int, height: int, stamp_ns: int, frame_id:
                            width=float(x1 - x0), height=float(y1 - y0), score=float(s), class_id=code[name]))
     return t.new(T_DETECTIONS, header=cv.make_header(t, stamp_ns, frame_id), image_width=int(width),
                  image_height=int(height), detections=items)
+
+
+def detections_from_msg(msg):
+    """grape_yield_msgs/BerryDetectionArray -> :class:`~grape_yield_ros.core.yolo.Detections` (boxes
+    in full-resolution colour pixels, classes ``berry`` and ``bunch``); None for an array whose
+    ``image_width`` is 0: the detector saw no colour image (none in the frame, or one that did not
+    decode), which is not the same as an image with no berries in it."""
+    from ..core.yolo import Detections
+
+    if int(msg.image_width) == 0:
+        return None
+    ds = list(msg.detections)
+    c = np.array([[d.u, d.v] for d in ds], dtype=np.float64).reshape(-1, 2)
+    wh = np.array([[d.width, d.height] for d in ds], dtype=np.float64).reshape(-1, 2)
+    return Detections(np.hstack([c - 0.5 * wh, c + 0.5 * wh]), np.array([d.score for d in ds], dtype=np.float64),
+                      np.array([int(d.class_id) for d in ds], dtype=np.int64), DETECTION_CLASSES)
 
 
 def yield_msg(types, frame_index: int, figures: YieldFigures, stamp_ns: int, frame_id: str):

@@ -98,6 +98,17 @@ class FrameNode(Node):
         raise NotImplementedError
 
 
+def quiet_teardown() -> None:
+    """Ignore further Ctrl-C while nodes are destroyed: rclpy's handler shuts the context down and then
+    hands the same SIGINT on to Python, whose KeyboardInterrupt would otherwise land inside
+    ``destroy_node`` (and a second Ctrl-C, or the graph's stop, the same)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
 def spin_node(factory, args=None) -> int:
     """Init rclpy, build the node with ``factory()``, spin until Ctrl-C / shutdown.
 
@@ -120,6 +131,7 @@ def spin_node(factory, args=None) -> int:
     except GrapeYieldError:
         return 2  # already logged by the node, naming the bad value
     finally:
+        quiet_teardown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()

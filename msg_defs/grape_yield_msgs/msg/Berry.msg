@@ -7,13 +7,15 @@ uint32 id
 # Sphere centre, metres.
 geometry_msgs/Point centre
 # Model radius, metres.
-float32 radius
+float64 radius
 # Radius from circle fitting on the colour image, metres; NaN where none.
-float32 radius_rgb
+float64 radius_rgb
 # Centre in the full-resolution colour image, pixels.
-float32 u
-float32 v
+float64 u
+float64 v
 # Confidence that this is a berry, 0..1.
-float32 score
+float64 score
 # SOURCE_YOLO, SOURCE_PEAK or SOURCE_FUSED.
 uint8 source
+# Where the radius came from: colour, hough, depth, grown, bunch or prior.
+string size_source

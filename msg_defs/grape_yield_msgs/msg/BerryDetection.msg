@@ -3,11 +3,11 @@ uint8 CLASS_BERRY=0
 uint8 CLASS_BUNCH=1
 
 # Box centre and size, pixels of the full-resolution colour image.
-float32 u
-float32 v
-float32 width
-float32 height
+float64 u
+float64 v
+float64 width
+float64 height
 # Detector score, 0..1.
-float32 score
+float64 score
 # CLASS_BERRY or CLASS_BUNCH.
 uint8 class_id

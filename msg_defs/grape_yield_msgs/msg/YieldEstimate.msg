@@ -12,3 +12,10 @@ float64 mass
 # Radius histogram: counts[i] berries with edges[i] <= r < edges[i+1], metres.
 float32[] radius_histogram_edges
 uint32[] radius_histogram_counts
+# Running totals since the yield node started (zero offline, where summary.json holds them): frames
+# seen, and berries, volume (m^3) and mass (kg) counting each berry once (frames that show one bunch
+# count its berries once; views.* parameters).
+uint32 frames_total
+uint32 berry_count_total
+float64 volume_total
+float64 mass_total

@@ -1,0 +1,54 @@
+"""``grape-yield graph``: run the node graph, in this process or one process per node."""
+
+from __future__ import annotations
+
+NAME = "graph"
+HELP = "run the ROS 2 node graph (ingest -> depth_peaks, registration, detector -> snapping -> berry_model -> yield)"
+
+
+def add_arguments(p):
+    p.add_argument("--profile", choices=("note10", "azure_kinect"), default="note10",
+                   help="the sensor profile whose topics the ingest node listens to (default note10)")
+    p.add_argument("--params-file", metavar="YAML",
+                   help="ROS --params-file for every node (default: config/<profile>.yaml)")
+    p.add_argument("--detector", choices=("fused", "yolo", "peaks"), default="fused",
+                   help="as for process: fused (default), yolo, or peaks (no detector node)")
+    p.add_argument("--processes", action="store_true", help="one process per node instead of one for all")
+    p.add_argument("--executor", choices=("single", "events", "multi"), default="single",
+                   help="executor of the one-process graph (default single; see the README's measurements)")
+    p.add_argument("--no-cloud", action="store_true", help="leave the registration node (the coloured cloud) out")
+    p.add_argument("--nodes", nargs="+", metavar="NODE", help="run only these nodes (default: all the detector needs)")
+
+
+def run(args) -> int:
+    import logging
+    import time
+
+    from ..errors import GrapeYieldError
+    from ..resources import config_file
+    from ..ros import graph as G
+
+    log = logging.getLogger("grape-yield.graph")
+    params_file = args.params_file or str(config_file(f"{args.profile}.yaml"))
+    names = args.nodes or G.node_names(args.detector, cloud=not args.no_cloud)
+    bad = [n for n in names if n not in G.NODES]
+    if bad:
+        raise GrapeYieldError(f"unknown node(s) {bad}; the graph's nodes are {list(G.NODES)}")
+    ros_args = G.ros_args(args.profile, params_file, args.detector)
+    log.info("nodes %s, params %s, %s", " ".join(names), params_file,
+             "one process per node" if args.processes else f"one process, {args.executor} executor")
+    if not args.processes:
+        return G.run_in_process(names, ros_args, args.executor,
+                                ready=lambda nodes: log.info("graph up: %d nodes in namespace /grape", len(nodes)))
+    procs = G.spawn(names, ros_args)
+    try:
+        while True:
+            for n, p in procs.items():
+                if p.poll() is not None:
+                    log.error("node %s exited with status %d: stopping the graph", n, p.returncode)
+                    return 2 if p.returncode == 2 else 1
+            time.sleep(0.5)
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        G.stop(procs)

@@ -1,0 +1,137 @@
+"""The node graph: which nodes, their arguments, and running them in one process or one per node.
+
+::
+
+    camera topics (contract s.1, live or `grape-yield replay`)
+        -> ingest -> frame
+    frame -> depth_peaks -> depth/filtered, peaks, berries/depth
+    frame + depth/filtered -> registration -> points
+    frame + depth/filtered -> detector -> detections                     (not with detector peaks)
+    frame + depth/filtered + berries/depth + detections -> snapping -> berries/snapped
+    frame + depth/filtered + berries/snapped -> berry_model -> berries, berries/markers
+    frame + berries -> yield -> yield
+
+All in the ``/grape`` namespace. Each node is also its own executable (``ros2 run grape_yield_ros
+NAME``, setup.py) and a module (``python -m grape_yield_ros.ros.NAME_node``).
+"""
+
+from __future__ import annotations
+
+import importlib
+import os
+import signal
+import subprocess
+import sys
+
+from ..messages.results import NAMESPACE
+
+#: node name -> (module under grape_yield_ros.ros, class), in data-flow order
+NODES = {
+    "ingest": ("ingest_node", "IngestNode"),
+    "depth_peaks": ("depth_peaks_node", "DepthPeaksNode"),
+    "registration": ("registration_node", "RegistrationNode"),
+    "detector": ("detector_node", "DetectorNode"),
+    "snapping": ("snapping_node", "SnappingNode"),
+    "berry_model": ("berry_model_node", "BerryModelNode"),
+    "yield": ("yield_node", "YieldNode"),
+}
+EXECUTORS = ("single", "events", "multi")
+
+
+def node_names(detector: str = "fused", cloud: bool = True) -> list[str]:
+    """The nodes a graph runs: no detector node for ``peaks``, no registration without the cloud."""
+    return [n for n in NODES if not (n == "detector" and detector == "peaks") and not (n == "registration" and not cloud)]
+
+
+def node_class(name: str):
+    mod, cls = NODES[name]
+    return getattr(importlib.import_module(f"{__package__}.{mod}"), cls)
+
+
+def ros_args(profile: str, params_file: str | None, detector: str, extra: list[str] = ()) -> list[str]:
+    """The ``--ros-args`` every node of the graph gets: the namespace, the params file, the profile
+    (ingest) and the detector (snapping)."""
+    args = ["--ros-args", "-r", f"__ns:={NAMESPACE}"]
+    if params_file:
+        args += ["--params-file", str(params_file)]
+    args += ["-p", f"profile:={profile}", "-p", f"detector:={detector}"]
+    return args + list(extra)
+
+
+def make_executor(kind: str):
+    """``single``: rclpy's SingleThreadedExecutor; ``events``: rclpy.experimental's EventsExecutor;
+    ``multi``: MultiThreadedExecutor (one thread per core)."""
+    from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+
+    if kind == "events":
+        from rclpy.experimental import EventsExecutor
+        return EventsExecutor()
+    if kind == "multi":
+        return MultiThreadedExecutor()
+    return SingleThreadedExecutor()
+
+
+def run_in_process(names: list[str], args: list[str], executor: str = "single", ready=None) -> int:
+    """All ``names`` as nodes of this process on one executor; spins until Ctrl-C or shutdown.
+    ``ready(nodes)`` is called once they exist. Exit status 0, or 2 when a node refused its
+    configuration (logged by the node, naming the bad value)."""
+    import rclpy
+    from rclpy.executors import ExternalShutdownException
+
+    from ..errors import GrapeYieldError
+    from .dds import apply_loopback_env
+    from .frame_node import quiet_teardown
+
+    apply_loopback_env()
+    rclpy.init(args=[sys.argv[0]] + args)
+    nodes = []
+    try:
+        for n in names:
+            nodes.append(node_class(n)())
+        ex = make_executor(executor)
+        for node in nodes:
+            ex.add_node(node)
+        if ready is not None:
+            ready(nodes)
+        ex.spin()
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except GrapeYieldError:
+        return 2
+    finally:
+        quiet_teardown()
+        for node in nodes:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+def node_command(name: str, args: list[str]) -> list[str]:
+    return [sys.executable, "-m", f"{__package__}.{NODES[name][0]}"] + args
+
+
+def spawn(names: list[str], args: list[str], env: dict | None = None, **popen) -> dict[str, subprocess.Popen]:
+    """One process per node (``--processes``), each with the loopback DDS set-up unless ``env``
+    says otherwise."""
+    from .dds import loopback_env
+
+    if env is None:
+        env = {**os.environ}
+        for k, v in loopback_env().items():
+            env.setdefault(k, v)
+    return {n: subprocess.Popen(node_command(n, args), env=env, **popen) for n in names}
+
+
+def stop(procs: dict[str, subprocess.Popen], timeout: float = 10.0) -> dict[str, int]:
+    """SIGINT every process, then wait (SIGKILL after ``timeout``); their exit codes."""
+    for p in procs.values():
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
+    codes = {}
+    for n, p in procs.items():
+        try:
+            codes[n] = p.wait(timeout=timeout)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            codes[n] = p.wait()
+    return codes

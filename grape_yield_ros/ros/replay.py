@@ -1,0 +1,187 @@
+"""``grape-yield replay``: a recorded bag into the live graph, and the graph's outputs into an MCAP.
+
+rosbag2_py and ``ros2 bag`` are not on PyPI: the bag is read with rosbags (its CDR bytes go out
+unchanged, ``publish`` of serialised data), and the recording is written with the project's
+rosbag2-compatible MCAP writer (:class:`~grape_yield_ros.bag.writer.OutputBagWriter`, the one
+``process`` writes ``output.mcap`` with).
+
+Timing: messages leave at their bag log times, scaled by ``rate`` (0: as fast as the graph takes
+them), from ``start`` seconds into the bag; ``/clock`` carries the bag time (nodes started with
+``use_sim_time`` follow it). With ``loop``, every pass after the first is shifted by the bag's
+length, so that stamps (and the ingest node's pairing) keep moving forward.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+from rclpy.node import Node
+from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
+
+from ..errors import BagError
+from ..messages import profiles as P
+from ..messages.conversions import rclpy_types, stamp_to_ns
+from ..messages.results import (T_BERRIES, T_CLOUD, T_DETECTIONS, T_IMAGE, T_MARKERS, T_YIELD, TOPIC_BERRIES,
+                                TOPIC_DETECTIONS, TOPIC_FILTERED, TOPIC_MARKERS, TOPIC_PEAKS, TOPIC_POINTS,
+                                TOPIC_YIELD)
+from .frame_node import TF_STATIC_QOS
+
+#: what ``--record`` records: the contract's /grape topics (section 2)
+RECORDED = {TOPIC_FILTERED: T_IMAGE, TOPIC_POINTS: T_CLOUD, TOPIC_PEAKS: T_CLOUD, TOPIC_DETECTIONS: T_DETECTIONS,
+            TOPIC_BERRIES: T_BERRIES, TOPIC_MARKERS: T_MARKERS, TOPIC_YIELD: T_YIELD}
+SENSOR_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
+RECORD_QOS = QoSProfile(depth=50, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
+                        durability=DurabilityPolicy.VOLATILE)
+
+
+def read_bag(path):
+    """(profile, [(log time ns, topic, msgtype, CDR bytes)] in log-time order, {topic: msgtype})."""
+    from rosbags.highlevel import AnyReader
+
+    from ..messages.typestore import get_typestore
+
+    p = Path(path)
+    if not p.exists():
+        raise BagError("no such bag", path=p)
+    try:
+        with AnyReader([p], default_typestore=get_typestore()) as r:
+            topics = {c.topic: c.msgtype for c in r.connections}
+            profile = P.profile_from_topics(topics, p)
+            msgs = [(t, c.topic, c.msgtype, bytes(raw)) for c, t, raw in r.messages()]
+    except BagError:
+        raise
+    except Exception as exc:   # rosbags' own errors: a truncated or damaged bag
+        raise BagError(f"cannot read: {type(exc).__name__}: {exc}", path=p) from None
+    msgs.sort(key=lambda m: m[0])
+    return profile, msgs, topics
+
+
+class Replayer(Node):
+    """Publishes a bag's messages (see the module docstring). ``depth_stamps``: the header stamps of
+    the bag's depth images, the frames the graph will answer."""
+
+    def __init__(self, bag, rate: float = 1.0, start: float = 0.0, loop: bool = False, clock: bool = True):
+        super().__init__("replay")
+        self.profile, self.msgs, topics = read_bag(bag)
+        self.rate, self.loop = float(rate), bool(loop)
+        self.types = rclpy_types()
+        t0 = self.msgs[0][0] if self.msgs else 0
+        self.start_ns = t0 + int(start * 1e9)
+        self.length_ns = (self.msgs[-1][0] - t0 + 1) if self.msgs else 0
+        self.pubs = {}
+        for topic, msgtype in topics.items():
+            qos = TF_STATIC_QOS if topic == P.TF_STATIC_TOPIC else SENSOR_QOS
+            self.pubs[topic] = self.create_publisher(self.types.cls(msgtype), topic, qos)
+        self.clock = self.create_publisher(self.types.cls("rosgraph_msgs/msg/Clock"), "/clock", 10) if clock else None
+        self.published = 0
+        self.passes = 0
+
+    def wait_for_graph(self, timeout: float) -> bool:
+        """Wait until the ingest node subscribes to the depth topic (True) or ``timeout`` s pass."""
+        import rclpy
+
+        depth = self.profile.depth
+        t_end = time.monotonic() + timeout
+        while time.monotonic() < t_end:
+            if self.count_subscribers(depth) > 0:
+                time.sleep(0.3)   # let the other topics of the same node match too
+                return True
+            rclpy.spin_once(self, timeout_sec=0.05)
+        return False
+
+    def _shifted(self, msgtype: str, raw: bytes, shift_ns: int):
+        """The message with its header stamp moved by ``shift_ns`` (loop passes after the first)."""
+        from rclpy.serialization import deserialize_message, serialize_message
+
+        cls = self.types.cls(msgtype)
+        msg = deserialize_message(raw, cls)
+        if hasattr(msg, "header"):
+            s = stamp_to_ns(msg.header.stamp) + shift_ns
+            msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(s, 10**9)
+        return serialize_message(msg)
+
+    def depth_stamps(self) -> list[int]:
+        from rclpy.serialization import deserialize_message
+
+        depth = self.profile.depth
+        cls = self.types.cls("sensor_msgs/msg/Image")
+        return [stamp_to_ns(deserialize_message(raw, cls).header.stamp) for t, topic, _, raw in self.msgs
+                if topic == depth and t >= self.start_ns]
+
+    def run(self, spin=None, stop=None) -> int:
+        """Publish the bag (every pass with ``loop``, until ``stop()`` is true); ``spin(timeout)`` is
+        called between messages so that the caller's subscriptions keep being served. Returns the
+        number of messages published."""
+        import rclpy
+
+        spin = spin or (lambda t: rclpy.spin_once(self, timeout_sec=t))
+        wall0 = time.monotonic()
+        shift = 0
+        while True:
+            for t, topic, msgtype, raw in self.msgs:
+                if t < self.start_ns and not (topic == P.TF_STATIC_TOPIC and shift == 0):
+                    continue
+                if stop is not None and stop():
+                    return self.published
+                if self.rate > 0:
+                    due = wall0 + (t + shift - self.start_ns) / 1e9 / self.rate
+                    while (wait := due - time.monotonic()) > 0:
+                        spin(min(wait, 0.05))
+                else:
+                    spin(0.0)
+                if shift and topic == P.TF_STATIC_TOPIC:
+                    continue   # latched once
+                data = raw if shift == 0 else self._shifted(msgtype, raw, shift)
+                if self.clock is not None:
+                    c = self.types.new("rosgraph_msgs/msg/Clock")
+                    c.clock.sec, c.clock.nanosec = divmod(t + shift, 10**9)
+                    self.clock.publish(c)
+                self.pubs[topic].publish(data)
+                self.published += 1
+            self.passes += 1
+            if not self.loop:
+                return self.published
+            shift += self.length_ns
+
+
+class Recorder(Node):
+    """Records the ``/grape`` topics of :data:`RECORDED` into an MCAP (at each message's header
+    stamp, the input's). ``answered`` holds the depth stamps that ``/grape/yield`` answered."""
+
+    def __init__(self, out):
+        from ..bag.writer import OutputBagWriter
+
+        super().__init__("record")
+        self.types = rclpy_types()
+        self.writer = OutputBagWriter(out, overwrite=True)
+        self.counts = {t: 0 for t in RECORDED}
+        self.answered: set[int] = set()
+        self.last_msg = time.monotonic()
+        self._subs = [self.create_subscription(self.types.cls(mt), topic, self._cb(topic, mt), RECORD_QOS)
+                      for topic, mt in RECORDED.items()]
+
+    def matched(self) -> int:
+        """How many recorded topics have a publisher."""
+        return sum(1 for t in RECORDED if self.count_publishers(t) > 0)
+
+    def _cb(self, topic: str, msgtype: str):
+        def cb(msg):
+            if hasattr(msg, "header"):
+                stamp = stamp_to_ns(msg.header.stamp)
+            elif getattr(msg, "markers", None):
+                stamp = stamp_to_ns(msg.markers[0].header.stamp)
+            else:
+                stamp = self.get_clock().now().nanoseconds
+            self.writer.write(topic, msgtype, msg, stamp)
+            self.counts[topic] += 1
+            self.last_msg = time.monotonic()
+            if topic == TOPIC_YIELD:
+                self.answered.add(stamp)
+        return cb
+
+    def close(self) -> None:
+        self.writer.close()
+
+    def abort(self) -> None:
+        self.writer.abort()
