@@ -18,6 +18,8 @@ def add_arguments(p):
     p.add_argument("--settle", type=float, default=15.0, metavar="S",
                    help="with --record: stop waiting for answers after this long without any (default 15)")
     p.add_argument("--no-clock", action="store_true", help="do not publish /clock")
+    p.add_argument("--params-file", metavar="YAML",
+                   help="the graph's params file, for the colour/depth pairing tolerance of --record's frame count")
 
 
 def run(args) -> int:
@@ -27,6 +29,7 @@ def run(args) -> int:
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
+    from ..core.params import PipelineParams, load_params_file
     from ..errors import GrapeYieldError
     from ..ros.dds import apply_loopback_env
     from ..ros.replay import Recorder, Replayer
@@ -52,9 +55,15 @@ def run(args) -> int:
                         args.wait)
         if rec is not None:
             t_end = time.monotonic() + args.wait
-            while rec.matched() < 3 and time.monotonic() < t_end:
+            while not rec.graph_up() and time.monotonic() < t_end:
                 ex.spin_once(timeout_sec=0.05)
-        expected = rep.depth_stamps() if rec is not None else []
+            if not rec.graph_up():
+                log.warning("the graph's berry_model and yield nodes did not come up within %.0f s", args.wait)
+            t_more = time.monotonic() + 1.0   # discovery of their subscriptions by the publishers before
+            while time.monotonic() < t_more:
+                ex.spin_once(timeout_sec=0.05)
+        expected = rep.frame_stamps(load_params_file(args.params_file).ingest.pair_tolerance_ms if args.params_file
+                                    else PipelineParams.defaults().ingest.pair_tolerance_ms) if rec is not None else []
         t0 = time.monotonic()
         n = rep.run(spin=lambda t: ex.spin_once(timeout_sec=t))
         log.info("published %d messages in %.1f s (%d pass(es))", n, time.monotonic() - t0, rep.passes)

@@ -16,6 +16,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import numpy as np
+
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy)
 
@@ -101,13 +103,27 @@ class Replayer(Node):
             msg.header.stamp.sec, msg.header.stamp.nanosec = divmod(s, 10**9)
         return serialize_message(msg)
 
-    def depth_stamps(self) -> list[int]:
+    def frame_stamps(self, tolerance_ms: float = 20.0) -> list[int]:
+        """The header stamps of the bag's depth images (from ``start``) that have a colour image within
+        ``tolerance_ms`` (``ingest.pair_tolerance_ms``): the frames the graph will answer."""
         from rclpy.serialization import deserialize_message
 
-        depth = self.profile.depth
-        cls = self.types.cls("sensor_msgs/msg/Image")
-        return [stamp_to_ns(deserialize_message(raw, cls).header.stamp) for t, topic, _, raw in self.msgs
-                if topic == depth and t >= self.start_ns]
+        prof = self.profile
+        colour_topics = {t for t in (prof.color_compressed, prof.color_raw) if t}
+        stamps = {"d": [], "c": []}
+        for t, topic, msgtype, raw in self.msgs:
+            if t < self.start_ns or not (topic == prof.depth or topic in colour_topics):
+                continue
+            msg = deserialize_message(raw, self.types.cls(msgtype))
+            stamps["d" if topic == prof.depth else "c"].append(stamp_to_ns(msg.header.stamp))
+        c = np.sort(np.asarray(stamps["c"], dtype=np.int64))
+        out = []
+        for d in stamps["d"]:
+            i = np.searchsorted(c, d)
+            near = [abs(int(c[j]) - d) for j in (i - 1, i) if 0 <= j < len(c)]
+            if near and min(near) <= tolerance_ms * 1e6:
+                out.append(d)
+        return out
 
     def run(self, spin=None, stop=None) -> int:
         """Publish the bag (every pass with ``loop``, until ``stop()`` is true); ``spin(timeout)`` is
@@ -161,9 +177,10 @@ class Recorder(Node):
         self._subs = [self.create_subscription(self.types.cls(mt), topic, self._cb(topic, mt), RECORD_QOS)
                       for topic, mt in RECORDED.items()]
 
-    def matched(self) -> int:
-        """How many recorded topics have a publisher."""
-        return sum(1 for t in RECORDED if self.count_publishers(t) > 0)
+    def graph_up(self) -> bool:
+        """Whether the graph's first and last stages publish (depth_peaks, berry_model, yield): their
+        subscriptions exist by then, they are made first."""
+        return all(self.count_publishers(t) > 0 for t in (TOPIC_FILTERED, TOPIC_BERRIES, TOPIC_YIELD))
 
     def _cb(self, topic: str, msgtype: str):
         def cb(msg):

@@ -1,0 +1,170 @@
+"""Graph tests: the whole node graph in separate processes over real DDS (loopback, a domain of this
+run's own), fed by `grape-yield replay`, against `grape-yield process` on the same bag."""
+
+import csv
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+BAG = REPO / "bags" / "note10_field.mcap"
+PARAMS = REPO / "config" / "note10.yaml"
+
+
+def _recorded(path):
+    """{topic: [(msgtype, message)]} of a recording, read with rosbags."""
+    from rosbags.highlevel import AnyReader
+
+    from grape_yield_ros.messages.typestore import get_typestore
+
+    ts = get_typestore()
+    out = {}
+    with AnyReader([Path(path)], default_typestore=ts) as r:
+        for c, _, raw in r.messages():
+            out.setdefault(c.topic, []).append((c.msgtype, ts.deserialize_cdr(raw, c.msgtype)))
+    return out
+
+
+def _stamp(msg):
+    h = msg.header if hasattr(msg, "header") else msg.markers[0].header
+    return h.stamp.sec * 10**9 + h.stamp.nanosec, h.frame_id
+
+
+def _input_frames():
+    from grape_yield_ros.bag.reader import FrameReader
+
+    return list(FrameReader(BAG))
+
+
+def _graph(dds_env, names=None, detector="fused"):
+    from grape_yield_ros.ros import graph as G
+
+    args = G.ros_args("note10", str(PARAMS), detector)
+    return G.spawn(names or G.node_names(detector), args, env=dds_env, stdout=subprocess.PIPE,
+                   stderr=subprocess.STDOUT, text=True)
+
+
+def _stop(procs):
+    from grape_yield_ros.ros import graph as G
+
+    codes = G.stop(procs)
+    logs = {n: p.stdout.read() for n, p in procs.items()}
+    return codes, logs
+
+
+def test_graph_in_processes_gives_the_berries_of_process(tmp_path, dds_env):
+    from grape_yield_ros.messages.results import berries_from_msg
+    from grape_yield_ros.ros.replay import RECORDED
+
+    procs = _graph(dds_env)
+    try:
+        rec = tmp_path / "graph.mcap"
+        r = subprocess.run([sys.executable, "-m", "grape_yield_ros.cli", "replay", str(BAG), "--rate", "2",
+                            "--record", str(rec), "--wait", "60"], env=dds_env, capture_output=True, text=True,
+                           timeout=180)
+        assert r.returncode == 0, r.stderr
+        assert "5 of 5 frames answered" in r.stderr, r.stderr
+    finally:
+        codes, logs = _stop(procs)
+    for n, log in logs.items():
+        assert "Traceback" not in log, (n, log)
+    assert all(c == 0 for c in codes.values()), codes
+    assert not any("dropped" in log for log in logs.values()), logs
+
+    out = tmp_path / "offline"
+    p = subprocess.run([sys.executable, "-m", "grape_yield_ros.cli", "process", str(BAG), "-o", str(out),
+                        "--params-file", str(PARAMS), "--no-mcap"], capture_output=True, text=True, timeout=300)
+    assert p.returncode == 0, p.stderr
+
+    frames = _input_frames()
+    got = _recorded(rec)
+    # every contract topic, with its type, the input's frame ids and stamps (one message per frame)
+    assert set(got) == set(RECORDED)
+    for topic, msgtype in RECORDED.items():
+        assert {t for t, _ in got[topic]} == {msgtype}, topic
+        stamps = [_stamp(m) for _, m in got[topic]]
+        if topic == "/grape/detections":
+            want = [(f.color_stamp_ns, f.color_frame_id) for f in frames]
+        else:
+            want = [(f.stamp_ns, f.depth_frame_id) for f in frames]
+        assert sorted(stamps) == sorted(want), topic
+    # the same berries as process: positions and radii as its CSV writes them
+    rows = list(csv.DictReader(open(out / "berries.csv")))
+    live = {_stamp(m)[0]: berries_from_msg(m) for _, m in got["/grape/berries"]}
+    assert sum(len(b) for b in live.values()) == len(rows) > 100
+    for f in frames:
+        mine = [r for r in rows if int(r["stamp_ns"]) == f.stamp_ns]
+        b = live[f.stamp_ns]
+        assert len(b) == len(mine)
+        xyz = np.array([[float(r[k]) for k in ("x_m", "y_m", "z_m")] for r in mine]).reshape(-1, 3)
+        np.testing.assert_allclose(b.centres_m, xyz, atol=6e-6)     # the CSV's 5 decimals
+        np.testing.assert_allclose(b.radius_m * 1e3, [float(r["radius_mm"]) for r in mine], atol=6e-4)
+        assert list(b.source) == [r["source"] for r in mine]
+    # the running totals of the yield node equal process's totals (each berry once)
+    import json
+
+    totals = json.loads((out / "summary.json").read_text())["totals"]
+    last = max((m for _, m in got["/grape/yield"]), key=lambda m: m.frame)
+    assert last.frames_total == len(frames) and last.berry_count_total == totals["berry_count"]
+    assert last.mass_total * 1e3 == pytest.approx(totals["mass_g"], rel=1e-6)
+
+
+def test_a_node_killed_mid_replay_restarts_and_the_rest_keeps_running(tmp_path, dds_environ, dds_env):
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from grape_yield_ros.ros import graph as G
+    from grape_yield_ros.ros.replay import Recorder, Replayer
+
+    procs = _graph(dds_env, detector="peaks")
+    restarted = {}
+    rclpy.init()
+    try:
+        rep = Replayer(BAG, rate=1.0)
+        rec = Recorder(tmp_path / "kill.mcap")
+        ex = SingleThreadedExecutor()
+        ex.add_node(rep)
+        ex.add_node(rec)
+        t_end = time.monotonic() + 90
+        while not rec.graph_up() and time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.1)
+        assert rec.graph_up(), "the graph did not come up"
+        assert rep.wait_for_graph(30)
+        t_end = time.monotonic() + 1.0     # the publishers' side of discovery
+        while time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.05)
+        stamps = rep.frame_stamps()
+        assert stamps == [f.stamp_ns for f in _input_frames()]
+        killed = {}
+
+        def spin(timeout):
+            ex.spin_once(timeout_sec=timeout)
+            if not killed and len(rec.answered) >= 2:
+                procs["berry_model"].kill()      # SIGKILL: no clean-up of its own
+                killed["at"] = len(rec.answered)
+                procs["berry_model"].wait()
+                restarted.update(_graph(dds_env, ["berry_model"], detector="peaks"))
+
+        rep.run(spin=spin)
+        t_end = time.monotonic() + 30
+        while stamps[-1] not in rec.answered and time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.1)
+        rec.close()
+    finally:
+        rclpy.try_shutdown()
+        alive = {n: p.poll() is None for n, p in procs.items() if n != "berry_model"}
+        codes, logs = _stop({**{n: p for n, p in procs.items() if n != "berry_model"}, **restarted})
+    assert killed, "the graph answered fewer than 2 frames before the kill"
+    assert all(alive.values()), alive                 # the others kept running
+    got = _recorded(tmp_path / "kill.mcap")
+    # the depth stage saw every frame; the restarted berry_model answered the frames after it came back
+    assert len(got["/grape/depth/filtered"]) == 5
+    answered = {_stamp(m)[0] for _, m in got["/grape/berries"]}
+    assert set(stamps[:2]) <= answered, "frames before the kill"
+    assert stamps[-1] in answered and stamps[-1] in rec.answered, "the restarted node did not resume"
+    assert "Traceback" not in logs["berry_model"], logs["berry_model"]
