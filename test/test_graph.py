@@ -74,7 +74,11 @@ def test_graph_in_processes_gives_the_berries_of_process(tmp_path, dds_env):
     for n, log in logs.items():
         assert "Traceback" not in log, (n, log)
     assert all(c == 0 for c in codes.values()), codes
-    assert not any("dropped" in log for log in logs.values()), logs
+    # every stage saw every frame: the summary each node logs at its end says "0 dropped"
+    import re
+    for n, log in logs.items():
+        if n != "ingest":
+            assert re.search(r"\b5 frames, .*; 0 dropped", log), (n, log)
 
     out = tmp_path / "offline"
     p = subprocess.run([sys.executable, "-m", "grape_yield_ros.cli", "process", str(BAG), "-o", str(out),

@@ -37,6 +37,7 @@ MODULES: tuple[str, ...] = (
     "pipeline",
     "yolo",
     "sizing",
+    "graph",
 )
 
 NOT_INSTALLED = "anchor not installed: "

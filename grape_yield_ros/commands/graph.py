@@ -14,9 +14,12 @@ def add_arguments(p):
     p.add_argument("--detector", choices=("fused", "yolo", "peaks"), default="fused",
                    help="as for process: fused (default), yolo, or peaks (no detector node)")
     p.add_argument("--processes", action="store_true", help="one process per node instead of one for all")
-    p.add_argument("--executor", choices=("single", "events", "multi"), default="single",
-                   help="executor of the one-process graph (default single; see the README's measurements)")
+    p.add_argument("--executor", choices=("single", "multi"), default="single",
+                   help="executor of the one-process graph (default single: the multi-threaded one measured "
+                        "30x slower here; see the README)")
     p.add_argument("--no-cloud", action="store_true", help="leave the registration node (the coloured cloud) out")
+    p.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
+                   help="set one parameter on every node, after the params file (repeatable)")
     p.add_argument("--nodes", nargs="+", metavar="NODE", help="run only these nodes (default: all the detector needs)")
 
 
@@ -34,7 +37,10 @@ def run(args) -> int:
     bad = [n for n in names if n not in G.NODES]
     if bad:
         raise GrapeYieldError(f"unknown node(s) {bad}; the graph's nodes are {list(G.NODES)}")
-    ros_args = G.ros_args(args.profile, params_file, args.detector)
+    bad = [x for x in args.param if ":=" not in x]
+    if bad:
+        raise GrapeYieldError(f"--param wants NAME:=VALUE, got {bad}")
+    ros_args = G.ros_args(args.profile, params_file, args.detector, [a for x in args.param for a in ("-p", x)])
     log.info("nodes %s, params %s, %s", " ".join(names), params_file,
              "one process per node" if args.processes else f"one process, {args.executor} executor")
     if not args.processes:

@@ -10,6 +10,8 @@ def add_arguments(p):
     p.add_argument("bag", metavar="BAG", help="rosbag2 directory or bare .mcap")
     p.add_argument("--rate", type=float, default=1.0, help="speed factor (default 1: real time; 0: as fast as it goes)")
     p.add_argument("--start", type=float, default=0.0, metavar="S", help="start this many seconds into the bag")
+    p.add_argument("--period", type=float, default=None, metavar="S",
+                   help="publish the captures S seconds apart (stamps moved with them) instead of the bag's spacing")
     p.add_argument("--loop", action="store_true", help="replay again and again (stamps keep moving forward)")
     p.add_argument("--record", metavar="OUT.mcap",
                    help="record every /grape topic until the replay ends and the graph has answered its last frame")
@@ -43,7 +45,8 @@ def run(args) -> int:
     rclpy.init()
     rec = None
     try:
-        rep = Replayer(args.bag, rate=args.rate, start=args.start, loop=args.loop, clock=not args.no_clock)
+        rep = Replayer(args.bag, rate=args.rate, start=args.start, loop=args.loop, clock=not args.no_clock,
+                       period_s=args.period)
         ex = SingleThreadedExecutor()
         ex.add_node(rep)
         if args.record:

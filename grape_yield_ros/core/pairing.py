@@ -15,6 +15,7 @@ stream ``a``. Items left without a partner are counted and dropped.
 
 from __future__ import annotations
 
+import collections
 import heapq
 from dataclasses import dataclass
 from typing import Any
@@ -44,12 +45,16 @@ class StampPairer:
         self.stats = PairStats()
         self._ready: list = []  # heap of committed pairs (stamp_a, seq_a, stamp_b, item_a, item_b)
         self._seq = 0
+        #: recent stamp intervals of each stream (its frame period), for commit_ahead
+        self.intervals = {"a": collections.deque(maxlen=16), "b": collections.deque(maxlen=16)}
 
     def push(self, stream: str, stamp_ns: int, item: Any) -> list[tuple[int, Any, int, Any]]:
         if stream not in self.items:
             raise ValueError(f"stream must be 'a' or 'b', got {stream!r}")
         t = int(stamp_ns)
         wm = self.watermark[stream]
+        if wm is not None and t > wm:
+            self.intervals[stream].append(t - wm)
         self.watermark[stream] = t if wm is None else max(wm, t)
         buf = self.items[stream]
         # keep stamp order (a late message is inserted at its place)
@@ -70,13 +75,25 @@ class StampPairer:
         a quiet spell: without it the newest pair waits for the next frame."""
         return self._resolve(final=False, settle=True)
 
+    def commit_ahead(self) -> list[tuple[int, Any, int, Any]]:
+        """Live input: commit the pairs that no item can still beat if each stream's next item comes
+        at least half its shortest recent interval (its frame period) after its newest; pairs need
+        not wait for the next frame then. Exact for streams at a steady rate (every camera); offline
+        input never calls it. Needs three intervals of each stream first."""
+        if min(len(g) for g in self.intervals.values()) < 3:
+            return []
+        return self._resolve(final=False, ahead=True)
+
     # -- internals -------------------------------------------------------------------------
-    def _future_far(self, stream: str, stamp: int, d: int, final: bool) -> bool:
-        """No future item of ``stream`` can come closer than ``d`` to ``stamp``."""
+    def _future_far(self, stream: str, stamp: int, d: int, final: bool, ahead: bool = False) -> bool:
+        """No future item of ``stream`` can come closer than ``d`` to ``stamp`` (``ahead``: nor
+        before half the stream's shortest recent interval after its newest item)."""
         wm = self.watermark[stream]
+        if ahead and wm is not None:
+            wm += min(self.intervals[stream]) // 2
         return final or (wm is not None and wm - stamp >= d)
 
-    def _resolve(self, final: bool, settle: bool = False) -> list[tuple[int, Any, int, Any]]:
+    def _resolve(self, final: bool, settle: bool = False, ahead: bool = False) -> list[tuple[int, Any, int, Any]]:
         A, B, tol = self.items["a"], self.items["b"], self.tol
         edges = []
         j0 = 0
@@ -95,7 +112,8 @@ class StampPairer:
             if ia in pairs or ib in used_b:
                 continue
             if ia in blocked_a or ib in blocked_b or not (
-                    self._future_far("b", ta, d, final or settle) and self._future_far("a", tb, d, final or settle)):
+                    self._future_far("b", ta, d, final or settle, ahead)
+                    and self._future_far("a", tb, d, final or settle, ahead)):
                 blocked_a.add(ia)  # a closer pair may still take one of them: wait
                 blocked_b.add(ib)
                 continue

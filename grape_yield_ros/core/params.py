@@ -116,6 +116,9 @@ class IngestParams(StageParams):
     live_settle_ms: float = param(30.0, "live nodes: commit the newest colour/depth pair once no message has "
                                         "arrived for this long, instead of waiting for the next frame to rule out "
                                         "a nearer partner; 0 = wait", lo=0.0, hi=10000.0, unit="ms")
+    live_commit_ahead: bool = param(True, "live nodes: commit a colour/depth pair as soon as each stream's own "
+                                          "frame period (half its shortest recent stamp interval) rules out a "
+                                          "nearer partner, without waiting live_settle_ms")
 
 
 @dataclass(frozen=True)

@@ -93,9 +93,23 @@ def _vol_ml(r_m: np.ndarray) -> float:
 def distinct_berries(frames: list[tuple[int, np.ndarray, np.ndarray]], prior_radius_m: float, params) -> dict:
     """``frames``: [(frame index, centres (N, 3) m, radii (N,) m)] in bag order. Returns the
     groups of views (one bunch each) with their distinct berry counts and volumes."""
-    p = params
-    groups: list[ViewGroup] = []
+    d = DistinctBerries(prior_radius_m, params)
     for idx, C, r in frames:
+        d.add(idx, C, r)
+    return d.result()
+
+
+class DistinctBerries:
+    """:func:`distinct_berries` one frame at a time (a live running total): :meth:`add` touches only
+    the last group of views, so each frame costs the same however many came before."""
+
+    def __init__(self, prior_radius_m: float, params):
+        self.prior = prior_radius_m
+        self.params = params
+        self.groups: list[ViewGroup] = []
+
+    def add(self, idx: int, C: np.ndarray, r: np.ndarray) -> None:
+        p, prior_radius_m, groups = self.params, self.prior, self.groups
         C = np.asarray(C, float).reshape(-1, 3)
         r = np.asarray(r, float).reshape(-1)
         g = groups[-1] if groups else None
@@ -144,16 +158,20 @@ def distinct_berries(frames: list[tuple[int, np.ndarray, np.ndarray]], prior_rad
             groups.append(g)
         if len(C) > g.largest:
             g.largest, g.largest_volume_ml = len(C), _vol_ml(r)
-    out = []
-    for g in groups:
-        if g.unresolved:
-            out.append({"frames": g.frames, "berry_count": g.largest, "volume_ml": round(g.largest_volume_ml, 4),
-                        "unresolved": True})
-        else:
-            out.append({"frames": g.frames, "berry_count": int(len(g.centres)), "volume_ml": round(_vol_ml(g.radii), 4),
-                        "unresolved": False, "seen_more_than_once": int(np.sum(g.views > 1))})
-    return {"groups": out, "berry_count": int(sum(o["berry_count"] for o in out)),
-            "volume_ml": round(float(sum(o["volume_ml"] for o in out)), 4)}
+
+    def result(self) -> dict:
+        """The groups so far, as :func:`distinct_berries` returns them."""
+        out = []
+        for g in self.groups:
+            if g.unresolved:
+                out.append({"frames": g.frames, "berry_count": g.largest, "volume_ml": round(g.largest_volume_ml, 4),
+                            "unresolved": True})
+            else:
+                out.append({"frames": g.frames, "berry_count": int(len(g.centres)),
+                            "volume_ml": round(_vol_ml(g.radii), 4), "unresolved": False,
+                            "seen_more_than_once": int(np.sum(g.views > 1))})
+        return {"groups": out, "berry_count": int(sum(o["berry_count"] for o in out)),
+                "volume_ml": round(float(sum(o["volume_ml"] for o in out)), 4)}
 
 
 def _same_place(a: np.ndarray, b: np.ndarray, match: float) -> bool:

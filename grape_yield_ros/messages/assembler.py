@@ -331,6 +331,11 @@ class FrameAssembler:
         self.stats["unpaired_color"] = self.pairer.stats.unpaired_b
         return out
 
+    def commit_ahead(self) -> list:
+        """Live input: the frames whose pairs each stream's frame period already decides
+        (:meth:`StampPairer.commit_ahead`)."""
+        return self._emit(self.pairer.commit_ahead())
+
     def settle(self) -> list:
         """Live input after a quiet spell: commit the pairs buffered now (see StampPairer.settle)."""
         return self._emit(self.pairer.settle())

@@ -77,6 +77,8 @@ class FrameNode(Node):
             self._last_msg_ns = now
             try:
                 frames = self.assembler.push(topic, msg, now)
+                if self.cfg.params.ingest.live_commit_ahead and self.assembler.pending:
+                    frames += self.assembler.commit_ahead()
             except GrapeYieldError as exc:
                 self.get_logger().error(f"{topic}: {exc}", throttle_duration_sec=5.0)
                 return
@@ -98,15 +100,27 @@ class FrameNode(Node):
         raise NotImplementedError
 
 
+def final_log(node, text: str) -> None:
+    """Log ``text`` while the node is destroyed: through its logger (and /rosout) while the context is
+    valid, else straight to stderr (after Ctrl-C, rclpy has already shut the context down)."""
+    if node.context.ok():
+        node.get_logger().info(text)
+    else:
+        import sys
+        print(f"[INFO] [{node.get_fully_qualified_name().lstrip('/').replace('/', '.')}]: {text}", file=sys.stderr)
+
+
 def quiet_teardown() -> None:
-    """Ignore further Ctrl-C while nodes are destroyed: rclpy's handler shuts the context down and then
-    hands the same SIGINT on to Python, whose KeyboardInterrupt would otherwise land inside
-    ``destroy_node`` (and a second Ctrl-C, or the graph's stop, the same)."""
+    """Ignore further Ctrl-C and SIGTERM while the nodes are destroyed: rclpy's handler shuts the
+    context down (destroying its nodes) and then hands the signal on to Python, whose
+    KeyboardInterrupt, or a second signal (the terminal's and the graph's stop), would otherwise
+    land inside ``destroy_node``."""
     import signal
     import threading
 
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
 def spin_node(factory, args=None) -> int:

@@ -35,7 +35,7 @@ NODES = {
     "berry_model": ("berry_model_node", "BerryModelNode"),
     "yield": ("yield_node", "YieldNode"),
 }
-EXECUTORS = ("single", "events", "multi")
+EXECUTORS = ("single", "multi")
 
 
 def node_names(detector: str = "fused", cloud: bool = True) -> list[str]:
@@ -59,13 +59,11 @@ def ros_args(profile: str, params_file: str | None, detector: str, extra: list[s
 
 
 def make_executor(kind: str):
-    """``single``: rclpy's SingleThreadedExecutor; ``events``: rclpy.experimental's EventsExecutor;
-    ``multi``: MultiThreadedExecutor (one thread per core)."""
+    """``single``: rclpy's SingleThreadedExecutor (the default: see the README's measurements);
+    ``multi``: MultiThreadedExecutor (one thread per core). rclpy.experimental's EventsExecutor is
+    not offered: in the Kilted wheels it spun a core at 100 % and delivered no message."""
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 
-    if kind == "events":
-        from rclpy.experimental import EventsExecutor
-        return EventsExecutor()
     if kind == "multi":
         return MultiThreadedExecutor()
     return SingleThreadedExecutor()

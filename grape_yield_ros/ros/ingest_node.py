@@ -14,7 +14,7 @@ import sys
 
 from ..messages.frame import T_FRAME, frame_to_msg
 from ..messages.results import TOPIC_FRAME, relative
-from .frame_node import FrameNode, spin_node
+from .frame_node import FrameNode, final_log, spin_node
 from .stage_node import STAGE_QOS
 
 
@@ -29,6 +29,16 @@ class IngestNode(FrameNode):
         self.frames_out += 1
         if self.frames_out == 1:
             self.get_logger().info(f"first frame out at stamp {frame.stamp_ns}")
+
+
+    def destroy_node(self):
+        if getattr(self, "_summarised", False):   # rclpy's shutdown destroys it first, then our teardown
+            return super().destroy_node()
+        self._summarised = True
+        st = self.assembler.stats
+        final_log(self, f"{self.frames_out} frames out; messages in: " + ", ".join(
+            f"{k} {v}" for k, v in sorted(st.items()) if v))
+        return super().destroy_node()
 
 
 def main(args=None) -> int:

@@ -59,18 +59,42 @@ def read_bag(path):
     return profile, msgs, topics
 
 
-class Replayer(Node):
-    """Publishes a bag's messages (see the module docstring). ``depth_stamps``: the header stamps of
-    the bag's depth images, the frames the graph will answer."""
+def retime(msgs, depth_topic: str, period_ns: int):
+    """New log times with each capture ``period_ns`` after the one before (the bag's own first log
+    time kept): a message belongs to the depth image nearest it in log time and keeps its offset to
+    it, clipped to a third of the period. Returns [(new log time, old log time, topic, msgtype,
+    CDR bytes)] in the new order (:meth:`Replayer` moves the header stamps with the log times)."""
+    td = np.array([t for t, topic, _, _ in msgs if topic == depth_topic], dtype=np.int64)
+    if td.size == 0:
+        return [(t, t, topic, mt, raw) for t, topic, mt, raw in msgs]
+    out = []
+    for t, topic, mt, raw in msgs:
+        k = int(np.argmin(np.abs(td - t)))
+        off = int(np.clip(t - td[k], -period_ns // 3, period_ns // 3))
+        out.append((int(td[0]) + k * period_ns + off, t, topic, mt, raw))
+    out.sort(key=lambda m: m[0])
+    return out
 
-    def __init__(self, bag, rate: float = 1.0, start: float = 0.0, loop: bool = False, clock: bool = True):
-        super().__init__("replay")
-        self.profile, self.msgs, topics = read_bag(bag)
-        self.rate, self.loop = float(rate), bool(loop)
+
+class Replayer(Node):
+    """Publishes a bag's messages (see the module docstring); ``period_s``: each capture that long
+    after the one before instead of the bag's own spacing (:func:`retime`), ``on_publish(topic,
+    msgtype, data)`` called after each message."""
+
+    def __init__(self, bag, rate: float = 1.0, start: float = 0.0, loop: bool = False, clock: bool = True,
+                 period_s: float | None = None, on_publish=None, **kw):
+        super().__init__("replay", **kw)
+        self.on_publish = on_publish   # called with (topic, msgtype, CDR bytes) after each message
         self.types = rclpy_types()
+        self.profile, self.msgs, topics = read_bag(bag)
+        if period_s:   # each capture period_s after the last, its header stamps moved with it
+            self.msgs = [(t, topic, mt, raw if topic == P.TF_STATIC_TOPIC or t == t_old else
+                          self._shifted(mt, raw, t - t_old))
+                         for t, t_old, topic, mt, raw in retime(self.msgs, self.profile.depth, int(period_s * 1e9))]
+        self.rate, self.loop = float(rate), bool(loop)
         t0 = self.msgs[0][0] if self.msgs else 0
         self.start_ns = t0 + int(start * 1e9)
-        self.length_ns = (self.msgs[-1][0] - t0 + 1) if self.msgs else 0
+        self.length_ns = (self.msgs[-1][0] - t0 + int((period_s or 0) * 1e9) + 1) if self.msgs else 0
         self.pubs = {}
         for topic, msgtype in topics.items():
             qos = TF_STATIC_QOS if topic == P.TF_STATIC_TOPIC else SENSOR_QOS
@@ -155,22 +179,27 @@ class Replayer(Node):
                     self.clock.publish(c)
                 self.pubs[topic].publish(data)
                 self.published += 1
+                if self.on_publish is not None:
+                    self.on_publish(topic, msgtype, data)
             self.passes += 1
-            if not self.loop:
+            if not self.loop or (stop is not None and stop()):
                 return self.published
             shift += self.length_ns
 
 
 class Recorder(Node):
     """Records the ``/grape`` topics of :data:`RECORDED` into an MCAP (at each message's header
-    stamp, the input's). ``answered`` holds the depth stamps that ``/grape/yield`` answered."""
+    stamp, the input's; ``out`` None: nothing written). ``answered`` holds the depth stamps that
+    ``/grape/yield`` answered, ``arrivals[topic][stamp]`` the ``time.perf_counter()`` at which each
+    frame's message first came."""
 
-    def __init__(self, out):
+    def __init__(self, out, **kw):
         from ..bag.writer import OutputBagWriter
 
-        super().__init__("record")
+        super().__init__("record", **kw)
         self.types = rclpy_types()
-        self.writer = OutputBagWriter(out, overwrite=True)
+        self.writer = OutputBagWriter(out, overwrite=True) if out is not None else None
+        self.arrivals: dict[str, dict[int, float]] = {t: {} for t in RECORDED}
         self.counts = {t: 0 for t in RECORDED}
         self.answered: set[int] = set()
         self.last_msg = time.monotonic()
@@ -190,7 +219,9 @@ class Recorder(Node):
                 stamp = stamp_to_ns(msg.markers[0].header.stamp)
             else:
                 stamp = self.get_clock().now().nanoseconds
-            self.writer.write(topic, msgtype, msg, stamp)
+            self.arrivals[topic].setdefault(stamp, time.perf_counter())
+            if self.writer is not None:
+                self.writer.write(topic, msgtype, msg, stamp)
             self.counts[topic] += 1
             self.last_msg = time.monotonic()
             if topic == TOPIC_YIELD:
@@ -198,7 +229,9 @@ class Recorder(Node):
         return cb
 
     def close(self) -> None:
-        self.writer.close()
+        if self.writer is not None:
+            self.writer.close()
 
     def abort(self) -> None:
-        self.writer.abort()
+        if self.writer is not None:
+            self.writer.abort()

@@ -25,6 +25,7 @@ from ..messages.conversions import rclpy_types, stamp_to_ns
 from ..messages.frame import T_FRAME, FrameDecoder
 from ..messages.join import FrameJoin
 from ..messages.results import TOPIC_FRAME, relative
+from .frame_node import final_log
 from .params import NodeParams
 
 #: how many frames a stage input holds while the node is busy (keep last)
@@ -58,6 +59,7 @@ class StageNode(Node):
         self.decode = FrameDecoder()
         self.frames_done = 0
         self.dropped = 0
+        self.stage_ms: list[float] = []
         self._last_index = None
         self._subs = [self.create_subscription(self.types.cls(T_FRAME), relative(TOPIC_FRAME), self._on_frame_msg, STAGE_QOS)]
         for n, (topic, msgtype, _) in self.inputs.items():
@@ -93,7 +95,23 @@ class StageNode(Node):
                 self.get_logger().error(f"frame {index} dropped: {exc}")
                 continue
             self.frames_done += 1
-            self.get_logger().debug(f"frame {index}: {1e3 * (time.perf_counter() - t0):.1f} ms")
+            ms = 1e3 * (time.perf_counter() - t0)
+            self.stage_ms.append(ms)
+            self.get_logger().debug(f"frame {index}: {ms:.1f} ms")
+
+    def summary(self) -> str:
+        """One line: frames done, the stage's median and worst time, frames dropped before it."""
+        import statistics
+
+        t = self.stage_ms
+        return (f"{self.frames_done} frames, stage {statistics.median(t):.1f} ms median, {max(t):.1f} ms max; "
+                f"{self.dropped + self.join.dropped} dropped" if t else f"no frames; {self.dropped} dropped")
+
+    def destroy_node(self):
+        if not getattr(self, "_summarised", False):   # rclpy's shutdown destroys it first, then our teardown
+            self._summarised = True
+            final_log(self, self.summary())
+        return super().destroy_node()
 
     def _params_changed(self, params) -> None:
         self.on_params(params)

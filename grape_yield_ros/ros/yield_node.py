@@ -8,7 +8,7 @@ from __future__ import annotations
 import sys
 
 from ..core.pipeline import Pipeline
-from ..core.views import distinct_berries
+from ..core.views import DistinctBerries
 from ..messages.results import T_BERRIES, T_YIELD, TOPIC_BERRIES, TOPIC_YIELD, berries_from_msg, yield_msg
 from .frame_node import spin_node
 from .stage_node import StageNode, depth_stamp
@@ -17,32 +17,33 @@ from .stage_node import StageNode, depth_stamp
 class YieldNode(StageNode):
     def __init__(self, **kw):
         super().__init__("yield", {"berries": (TOPIC_BERRIES, T_BERRIES, depth_stamp)}, **kw)
+        self.figures: list = []
         self.on_params(self.cfg.params)
         self.pub_yield = self.pub(T_YIELD, TOPIC_YIELD)
-        self.seen: list = []     # (frame index, centres, radii) of every frame so far
-        self.figures: list = []
 
     def on_params(self, params) -> None:
+        """(Re)start the running totals with these parameters."""
         self.pipeline = Pipeline(params, detector="peaks", cloud=False)
+        self.distinct = DistinctBerries(params.berry.prior_radius_mm * 1e-3, params.views)
+        self.figures = []
 
     def totals(self) -> dict:
-        p = self.pipeline.params
-        if not p.views.enabled:   # the sum of the frames: a berry seen twice counts twice
+        if not self.pipeline.params.views.enabled:   # the sum of the frames: a berry seen twice counts twice
             return {"berry_count": sum(f.berry_count for f in self.figures),
                     "volume_ml": sum(f.volume_ml for f in self.figures)}
-        res = distinct_berries(self.seen, p.berry.prior_radius_mm * 1e-3, p.views)
-        return {"berry_count": sum(g["berry_count"] for g in res["groups"]),
-                "volume_ml": float(sum(g["volume_ml"] for g in res["groups"]))}
+        groups = self.distinct.result()["groups"]
+        return {"berry_count": sum(g["berry_count"] for g in groups),
+                "volume_ml": float(sum(g["volume_ml"] for g in groups))}
 
     def on_frame(self, frame, pieces) -> None:
         berries = berries_from_msg(pieces["berries"])
         figures = self.pipeline.figures(berries)
-        self.seen.append((frame.index, berries.centres_m, berries.radius_m))
+        self.distinct.add(frame.index, berries.centres_m, berries.radius_m)
         self.figures.append(figures)
         tot = self.totals()
         density = self.pipeline.params.sections["yield"].berry_density_g_per_ml
         msg = yield_msg(self.types, frame.index, figures, frame.stamp_ns, frame.depth_frame_id)
-        msg.frames_total = len(self.seen)
+        msg.frames_total = len(self.figures)
         msg.berry_count_total = int(tot["berry_count"])
         msg.volume_total = tot["volume_ml"] * 1e-6
         msg.mass_total = tot["volume_ml"] * density * 1e-3
