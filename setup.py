@@ -8,7 +8,6 @@ package_name = "grape_yield_ros"
 
 # One executable per ROS node (``ros2 run grape_yield_ros NODE``): name -> module:function.
 NODES = {
-    "points_node": "grape_yield_ros.ros.points_node:main",
     "ingest": "grape_yield_ros.ros.ingest_node:main",
     "depth_peaks": "grape_yield_ros.ros.depth_peaks_node:main",
     "registration": "grape_yield_ros.ros.registration_node:main",
@@ -27,10 +26,11 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + package_name]),
         ("share/" + package_name, ["package.xml"]),
         ("share/" + package_name + "/config", sorted(glob("config/*"))),
+        ("share/" + package_name + "/launch", sorted(glob("launch/*.launch.py"))),
     ],
     python_requires=">=3.10",
     install_requires=["numpy", "scipy", "opencv-python-headless", "onnxruntime", "pyyaml", "rosbags", "mcap",
-                      "numba"],
+                      "numba", "foxglove-sdk"],
     extras_require={
         # Training only: never imported by the runtime. ultralytics is AGPL-3.0. torch 2.14.1 with
         # torchvision 0.29.1 (pip takes both from local disk for Python 3.11 here; torchvision from
@@ -40,7 +40,7 @@ setup(
         # Anchors for `grape-yield bench` (the alternatives a user would otherwise run).
         # open3d-cpu needs the system library libusb-1.0 (Debian: libusb-1.0-0) to import.
         "bench": ["open3d-cpu==0.20.0", "findpeaks==2.7.5"],
-        "test": ["pytest", "mcap-ros2-support"],
+        "test": ["pytest", "mcap-ros2-support", "websockets"],
     },
     zip_safe=True,
     maintainer="grape_yield_ros developers",

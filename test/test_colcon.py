@@ -2,10 +2,10 @@
 
 Builds, in ``tmp_path``, a workspace holding copies of ``msg_defs/grape_yield_msgs`` (ament_cmake) and
 of the repository's ament_python package ``grape_yield_ros`` (package.xml, setup.py, setup.cfg,
-resource/, grape_yield_ros/, config/ only: colcon never sees .venv, .git or build trees), with this
+resource/, grape_yield_ros/, config/, launch/ only: colcon never sees .venv, .git or build trees), with this
 venv as the underlay (``AMENT_PREFIX_PATH``/``CMAKE_PREFIX_PATH``), using the venv's colcon. The
 tf2_msgs stand-in (``msg_defs/tf2_msgs``, COLCON_IGNOREd in the repository) is copied in only when the
-underlay has no tf2_msgs. Then ``install/grape_yield_ros/lib/grape_yield_ros/points_node`` is started
+underlay has no tf2_msgs. Then ``install/grape_yield_ros/lib/grape_yield_ros/ingest`` is started
 with the workspace's ``local_setup.bash`` sourced, must show up in the ROS graph, and must exit
 cleanly (status 0, no traceback) on SIGINT.
 """
@@ -25,8 +25,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 PREFIX = Path(sys.prefix)
-NODE = "points_node"
-PY_PACKAGE_ITEMS = ["package.xml", "setup.py", "setup.cfg", "resource", "grape_yield_ros", "config"]
+NODE = "ingest"
+PY_PACKAGE_ITEMS = ["package.xml", "setup.py", "setup.cfg", "resource", "grape_yield_ros", "config", "launch"]
 _IGNORE = shutil.ignore_patterns("__pycache__", "*.pyc", "*.egg-info", "COLCON_IGNORE")
 
 
@@ -95,6 +95,11 @@ def _sourced(ws: Path, command: str) -> list[str]:
 def test_install_space_layout(workspace):
     ws, env, _ = workspace
     assert (ws / "install" / "grape_yield_ros" / "lib" / "grape_yield_ros" / NODE).is_file()
+    from grape_yield_ros.ros.graph import NODES
+    for name in NODES:   # `ros2 run grape_yield_ros NAME` for every node of the graph
+        assert (ws / "install" / "grape_yield_ros" / "lib" / "grape_yield_ros" / name).is_file(), name
+    assert (ws / "install" / "grape_yield_ros" / "share" / "grape_yield_ros" / "launch"
+            / "grape_yield.launch.py").is_file()
     assert (ws / "install" / "grape_yield_ros" / "share" / "grape_yield_ros" / "config"
             / "fastdds_localhost.xml").is_file()
     assert (ws / "install" / "grape_yield_msgs" / "share" / "grape_yield_msgs" / "msg" / "Berry.msg").is_file()

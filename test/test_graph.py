@@ -97,6 +97,18 @@ def test_graph_in_processes_gives_the_berries_of_process(tmp_path, dds_env):
         else:
             want = [(f.stamp_ns, f.depth_frame_id) for f in frames]
         assert sorted(stamps) == sorted(want), topic
+    # the registration node's cloud is the offline one, point for point
+    from grape_yield_ros.core.params import load_params_file
+    from grape_yield_ros.core.pipeline import Pipeline
+    from grape_yield_ros.messages.conversions import cloud_to_array
+
+    pipe = Pipeline(load_params_file(PARAMS), detector="peaks")
+    clouds = {_stamp(m)[0]: cloud_to_array(m) for _, m in got["/grape/points"]}
+    for f in frames[:2]:
+        pts, cols = pipe.cloud_of(f, pipe.depth_stage(f).filtered_depth)[0]
+        arr = clouds[f.stamp_ns]
+        np.testing.assert_array_equal(np.stack([arr["x"], arr["y"], arr["z"]], axis=1), pts)
+        assert len(pts) > 10000
     # the same berries as process: positions and radii as its CSV writes them
     rows = list(csv.DictReader(open(out / "berries.csv")))
     live = {_stamp(m)[0]: berries_from_msg(m) for _, m in got["/grape/berries"]}
@@ -172,3 +184,65 @@ def test_a_node_killed_mid_replay_restarts_and_the_rest_keeps_running(tmp_path, 
     assert set(stamps[:2]) <= answered, "frames before the kill"
     assert stamps[-1] in answered and stamps[-1] in rec.answered, "the restarted node did not resume"
     assert "Traceback" not in logs["berry_model"], logs["berry_model"]
+
+
+def test_launch_file_and_executables_name_every_node_of_the_graph():
+    """`ros2 launch` (launch is not on PyPI: read, not run) and `ros2 run` know the same nodes as `graph`."""
+    import ast
+
+    from grape_yield_ros.ros import graph as G
+
+    tree = ast.parse((REPO / "launch" / "grape_yield.launch.py").read_text())
+    launch_nodes = next(ast.literal_eval(n.value) for n in tree.body if isinstance(n, ast.Assign)
+                        and getattr(n.targets[0], "id", "") == "NODES")
+    assert tuple(launch_nodes) == tuple(G.NODES)
+    setup = ast.parse((REPO / "setup.py").read_text())
+    exes = next(ast.literal_eval(n.value) for n in setup.body if isinstance(n, ast.Assign)
+                and getattr(n.targets[0], "id", "") == "NODES")
+    for name, (mod, cls) in G.NODES.items():
+        assert exes[name] == f"grape_yield_ros.ros.{mod}:main"
+        assert hasattr(G.node_class(name), "on_frame"), cls
+
+
+def test_slow_stage_drops_old_frames_and_a_stalled_subscriber_never_blocks_ingest(tmp_path, dds_environ, dds_env):
+    """Captures at 50 Hz, faster than the depth stage: it skips to the newest frame (keep last) and
+    counts what it skipped; a subscriber that never takes its messages does not slow the ingest."""
+    import re
+
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from grape_yield_ros.messages.frame import T_FRAME
+    from grape_yield_ros.ros.replay import Replayer
+    from grape_yield_ros.ros.stage_node import STAGE_QOS
+
+    procs = _graph(dds_env, ["ingest", "depth_peaks"], detector="peaks")
+    rclpy.init()
+    passes = 6
+    try:
+        rep = Replayer(BAG, rate=1.0, loop=True, period_s=0.02)
+        stalled = rclpy.create_node("stalled")   # never spun: its reader is full and never acks
+        stalled.create_subscription(rep.types.cls(T_FRAME), "/grape/frame", lambda m: time.sleep(60), STAGE_QOS)
+        ex = SingleThreadedExecutor()
+        ex.add_node(rep)
+        t_end = time.monotonic() + 90
+        while not (rep.count_subscribers("/note10/depth/image_raw") and rep.count_publishers("/grape/peaks")) \
+                and time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.1)
+        time.sleep(1.0)
+        n_frames = len(rep.frame_stamps())
+        t0 = time.monotonic()
+        rep.run(spin=lambda t: ex.spin_once(timeout_sec=t), stop=lambda: rep.passes >= passes)
+        took = time.monotonic() - t0
+        time.sleep(3.0)
+    finally:
+        rclpy.try_shutdown()
+        codes, logs = _stop(procs)
+    frames = n_frames * passes
+    assert took < 0.02 * frames + 3.0                 # the replay kept its pace
+    assert f"{frames} frames out" in logs["ingest"], logs["ingest"]   # ingest was never held up
+    m = re.search(r"\[grape\.depth_peaks\]: (\d+) frames, .*; (\d+) dropped", logs["depth_peaks"])
+    assert m, logs["depth_peaks"]
+    done, dropped = int(m.group(1)), int(m.group(2))
+    assert dropped > 0 and done + dropped == frames, (done, dropped)
+    assert "dropped (keep last" in logs["depth_peaks"]

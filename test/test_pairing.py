@@ -109,3 +109,39 @@ def test_settle_commits_the_newest_pair_but_keeps_items_still_waiting_for_a_part
     assert [(x, y) for x, _, y, _ in p.settle()] == [(0, 5 * MS)]
     assert p.stats.unpaired_b == 0 and len(p.items["b"]) == 1
     assert [(x, y) for x, _, y, _ in p.push("a", 201 * MS, "d1") + p.flush()] == [(201 * MS, 200 * MS)]
+
+
+def test_commit_ahead_pairs_a_steady_camera_without_waiting_for_the_next_frame():
+    """5 Hz colour 3 ms before 5 Hz depth: once each stream has shown its period, a pair is final as
+    soon as both are in (no item of either can come within half a period of the last)."""
+    from grape_yield_ros.core.pairing import StampPairer
+
+    p = StampPairer(20_000_000)
+    period = 200_000_000
+    got = []
+    for k in range(6):
+        t = 10**12 + k * period
+        got += p.push("b", t - 3_000_000, f"c{k}")
+        got += p.push("a", t, f"d{k}")
+        ahead = p.commit_ahead()
+        if k < 3:
+            assert ahead == []        # three intervals of each stream first
+        else:
+            assert [x[1] for x in ahead] == [f"d{k}"]
+        got += ahead
+    assert [(x[1], x[3]) for x in got] == [(f"d{k}", f"c{k}") for k in range(6)]
+
+
+def test_commit_ahead_waits_where_a_nearer_partner_could_still_come():
+    """Depth at 5 Hz but colour at 50 Hz: the colour 15 ms after a depth image could be nearer than
+    the one 12 ms before it, and half the colour period (10 ms) does not rule it out."""
+    from grape_yield_ros.core.pairing import StampPairer
+
+    p = StampPairer(20_000_000)
+    for k in range(4):
+        p.push("a", k * 200_000_000, k)
+        for j in range(10):
+            p.push("b", k * 200_000_000 - 12_000_000 + j * 20_000_000, (k, j))
+    p.push("a", 800_000_000, 4)
+    p.push("b", 800_000_000 - 12_000_000, (4, 0))
+    assert [x for x in p.commit_ahead() if x[0] == 800_000_000] == []

@@ -18,6 +18,10 @@ def add_arguments(p):
                    help="executor of the one-process graph (default single: the multi-threaded one measured "
                         "30x slower here; see the README)")
     p.add_argument("--no-cloud", action="store_true", help="leave the registration node (the coloured cloud) out")
+    p.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                   help="also serve the /grape topics to Foxglove over its WebSocket protocol (default port 8765)")
+    p.add_argument("--foxglove-host", default="127.0.0.1", metavar="HOST",
+                   help="address the Foxglove server binds to (default 127.0.0.1: this machine only)")
     p.add_argument("-p", "--param", action="append", default=[], metavar="NAME:=VALUE",
                    help="set one parameter on every node, after the params file (repeatable)")
     p.add_argument("--nodes", nargs="+", metavar="NODE", help="run only these nodes (default: all the detector needs)")
@@ -43,10 +47,23 @@ def run(args) -> int:
     ros_args = G.ros_args(args.profile, params_file, args.detector, [a for x in args.param for a in ("-p", x)])
     log.info("nodes %s, params %s, %s", " ".join(names), params_file,
              "one process per node" if args.processes else f"one process, {args.executor} executor")
+    extra = []
+    if args.foxglove is not None:
+        from ..ros.foxglove_bridge import FoxgloveBridge
+        extra.append(lambda: FoxgloveBridge(args.foxglove, args.foxglove_host))
     if not args.processes:
-        return G.run_in_process(names, ros_args, args.executor,
+        return G.run_in_process(names, ros_args, args.executor, extra=extra,
                                 ready=lambda nodes: log.info("graph up: %d nodes in namespace /grape", len(nodes)))
     procs = G.spawn(names, ros_args)
+    if args.foxglove is not None:
+        import os
+        import subprocess
+        import sys
+
+        from ..ros.dds import loopback_env
+        procs["foxglove_bridge"] = subprocess.Popen(
+            [sys.executable, "-m", "grape_yield_ros.ros.foxglove_bridge", str(args.foxglove), args.foxglove_host],
+            env={**loopback_env(), **os.environ})
     try:
         while True:
             for n, p in procs.items():

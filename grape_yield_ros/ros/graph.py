@@ -69,10 +69,11 @@ def make_executor(kind: str):
     return SingleThreadedExecutor()
 
 
-def run_in_process(names: list[str], args: list[str], executor: str = "single", ready=None) -> int:
-    """All ``names`` as nodes of this process on one executor; spins until Ctrl-C or shutdown.
-    ``ready(nodes)`` is called once they exist. Exit status 0, or 2 when a node refused its
-    configuration (logged by the node, naming the bad value)."""
+def run_in_process(names: list[str], args: list[str], executor: str = "single", ready=None, extra=()) -> int:
+    """All ``names`` as nodes of this process on one executor, plus a node from each factory in
+    ``extra`` (the Foxglove bridge); spins until Ctrl-C or shutdown. ``ready(nodes)`` is called
+    once they exist. Exit status 0, or 2 when a node refused its configuration (logged by the node,
+    naming the bad value)."""
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
@@ -86,6 +87,8 @@ def run_in_process(names: list[str], args: list[str], executor: str = "single", 
     try:
         for n in names:
             nodes.append(node_class(n)())
+        for factory in extra:
+            nodes.append(factory())
         ex = make_executor(executor)
         for node in nodes:
             ex.add_node(node)

@@ -32,7 +32,8 @@ class IngestNode(FrameNode):
 
 
     def destroy_node(self):
-        if getattr(self, "_summarised", False):   # rclpy's shutdown destroys it first, then our teardown
+        if getattr(self, "_summarised", False) or not hasattr(self, "frames_out"):
+            # rclpy's shutdown destroyed it already; or it never finished starting (a bad parameter)
             return super().destroy_node()
         self._summarised = True
         st = self.assembler.stats

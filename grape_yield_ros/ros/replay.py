@@ -128,26 +128,27 @@ class Replayer(Node):
         return serialize_message(msg)
 
     def frame_stamps(self, tolerance_ms: float = 20.0) -> list[int]:
-        """The header stamps of the bag's depth images (from ``start``) that have a colour image within
-        ``tolerance_ms`` (``ingest.pair_tolerance_ms``): the frames the graph will answer."""
+        """The header stamps of the bag's depth images (from ``start``) that the ingest pairs with a
+        colour image (``tolerance_ms``: ``ingest.pair_tolerance_ms``): the frames the graph will answer."""
         from rclpy.serialization import deserialize_message
 
         prof = self.profile
         colour_topics = {t for t in (prof.color_compressed, prof.color_raw) if t}
-        stamps = {"d": [], "c": []}
+        stamps: dict[str, list[int]] = {"d": [], "c": []}
         for t, topic, msgtype, raw in self.msgs:
             if t < self.start_ns or not (topic == prof.depth or topic in colour_topics):
                 continue
             msg = deserialize_message(raw, self.types.cls(msgtype))
             stamps["d" if topic == prof.depth else "c"].append(stamp_to_ns(msg.header.stamp))
-        c = np.sort(np.asarray(stamps["c"], dtype=np.int64))
-        out = []
-        for d in stamps["d"]:
-            i = np.searchsorted(c, d)
-            near = [abs(int(c[j]) - d) for j in (i - 1, i) if 0 <= j < len(c)]
-            if near and min(near) <= tolerance_ms * 1e6:
-                out.append(d)
-        return out
+        # the ingest's own pairing (greedy nearest stamps within the tolerance), offline
+        from ..core.pairing import StampPairer
+
+        pairer = StampPairer(int(round(tolerance_ms * 1e6)))
+        pairs = []
+        for st, stream in sorted([(x, "a") for x in stamps["d"]] + [(x, "b") for x in stamps["c"]]):
+            pairs += pairer.push(stream, st, None)
+        pairs += pairer.flush()
+        return sorted(p[0] for p in pairs)
 
     def run(self, spin=None, stop=None) -> int:
         """Publish the bag (every pass with ``loop``, until ``stop()`` is true); ``spin(timeout)`` is

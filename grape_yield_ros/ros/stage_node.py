@@ -108,7 +108,8 @@ class StageNode(Node):
                 f"{self.dropped + self.join.dropped} dropped" if t else f"no frames; {self.dropped} dropped")
 
     def destroy_node(self):
-        if not getattr(self, "_summarised", False):   # rclpy's shutdown destroys it first, then our teardown
+        if not getattr(self, "_summarised", False) and hasattr(self, "join"):
+            # once: rclpy's shutdown destroys it first, then our teardown; not when it never started
             self._summarised = True
             final_log(self, self.summary())
         return super().destroy_node()
