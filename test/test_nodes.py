@@ -2,8 +2,12 @@
 
 import subprocess
 import sys
+from pathlib import Path
 
+import numpy as np
 import pytest
+
+SAMPLE = Path(__file__).resolve().parents[1] / "bags" / "note10_field.mcap"
 
 
 @pytest.mark.parametrize("node,arg,needle", [
@@ -41,3 +45,30 @@ def test_parameter_change_validated_by_schema(dds_environ):
         node.destroy_node()
     finally:
         rclpy.try_shutdown()
+
+
+def test_ingest_takes_a_calibration_file_over_the_topics(tmp_path, dds_environ):
+    import rclpy
+    from rclpy.parameter import Parameter
+
+    from grape_yield_ros.bag.reader import FrameReader
+    from grape_yield_ros.core.types import Calibration
+    from grape_yield_ros.ros.ingest_node import IngestNode
+
+    cal = next(iter(FrameReader(SAMPLE))).calibration
+    T = cal.T + np.array([0.001, 0.0, 0.0])
+    Calibration(cal.color, cal.depth, cal.R, T).to_yaml(tmp_path / "calib.yaml")
+    rclpy.init()
+    try:
+        node = IngestNode(parameter_overrides=[Parameter("calibration_file", value=str(tmp_path / "calib.yaml"))])
+        np.testing.assert_array_equal(node.assembler.calibration.T, T)
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+
+
+def test_ingest_refuses_a_calibration_file_it_cannot_read(dds_env, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "grape_yield_ros.ros.ingest_node", "--ros-args", "-p",
+                        f"calibration_file:={tmp_path / 'none.yaml'}"], env=dds_env, capture_output=True, text=True,
+                       timeout=30)
+    assert r.returncode == 2 and "none.yaml" in r.stderr + r.stdout and "Traceback" not in r.stderr

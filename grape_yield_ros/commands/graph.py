@@ -11,6 +11,8 @@ def add_arguments(p):
                    help="the sensor profile whose topics the ingest node listens to (default note10)")
     p.add_argument("--params-file", metavar="YAML",
                    help="ROS --params-file for every node (default: config/<profile>.yaml)")
+    p.add_argument("--calibration", metavar="YAML",
+                   help="calibration from `calibrate` for the ingest node; wins over camera_info and /tf_static")
     p.add_argument("--detector", choices=("fused", "yolo", "peaks"), default="fused",
                    help="as for process: fused (default), yolo, or peaks (no detector node)")
     p.add_argument("--processes", action="store_true", help="one process per node instead of one for all")
@@ -44,7 +46,10 @@ def run(args) -> int:
     bad = [x for x in args.param if ":=" not in x]
     if bad:
         raise GrapeYieldError(f"--param wants NAME:=VALUE, got {bad}")
-    ros_args = G.ros_args(args.profile, params_file, args.detector, [a for x in args.param for a in ("-p", x)])
+    params = [a for x in args.param for a in ("-p", x)]
+    if args.calibration:
+        params += ["-p", f"calibration_file:={args.calibration}"]
+    ros_args = G.ros_args(args.profile, params_file, args.detector, params)
     log.info("nodes %s, params %s, %s", " ".join(names), params_file,
              "one process per node" if args.processes else f"one process, {args.executor} executor")
     extra = []

@@ -9,6 +9,7 @@ and dropped, never fatal.
 
 from __future__ import annotations
 
+from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 from rclpy.qos import (DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy, qos_profile_sensor_data)
 
@@ -28,8 +29,10 @@ class FrameNode(Node):
     """A node fed with Frames. Subclasses implement ``on_frame(frame)``.
 
     Parameter ``profile`` (``note10`` or ``azure_kinect``) picks the input topics;
-    ``sections`` are the stage parameter sections (schema) the node declares, always
-    with ``ingest``; ``self.cfg.params`` holds their validated values.
+    ``calibration_file`` (read-only; a calibration YAML from ``calibrate``, contract s.6) wins over
+    the camera_info and ``/tf_static`` topics, as ``process --calibration`` does; ``sections`` are
+    the stage parameter sections (schema) the node declares, always with ``ingest``;
+    ``self.cfg.params`` holds their validated values.
     """
 
     def __init__(self, name: str, sections: tuple = (), **kw):
@@ -42,9 +45,22 @@ class FrameNode(Node):
         except GrapeYieldError as exc:
             self.get_logger().fatal(str(exc))
             raise
+        calib_file = self.declare_parameter(
+            "calibration_file", "", ParameterDescriptor(
+                description="calibration YAML (contract s.6) that wins over camera_info and /tf_static; "
+                            "empty: from the topics", read_only=True)).value
+        calibration = None
+        if calib_file:
+            from ..core.types import Calibration
+            try:
+                calibration = Calibration.from_yaml(calib_file)
+            except (GrapeYieldError, OSError) as exc:
+                self.get_logger().fatal(f"calibration_file {calib_file!r}: {exc}")
+                raise GrapeYieldError(f"calibration_file {calib_file!r}: {exc}") from None
+            self.get_logger().info(f"calibration from {calib_file}")
         self.types = rclpy_types()
         self.assembler = FrameAssembler(self.profile, self.cfg.params.ingest, where=f"node {name}",
-                                        source=f"ros:{self.get_fully_qualified_name()}")
+                                        source=f"ros:{self.get_fully_qualified_name()}", calibration=calibration)
         topics = self.profile.topics()
         self._subs = []
         for topic in self.assembler.topics:
