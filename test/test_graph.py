@@ -97,6 +97,9 @@ def test_graph_in_processes_gives_the_berries_of_process(tmp_path, dds_env):
         else:
             want = [(f.stamp_ns, f.depth_frame_id) for f in frames]
         assert sorted(stamps) == sorted(want), topic
+    # the recording decodes with the independent mcap + mcap-ros2-support reader too (what Foxglove reads)
+    from test_bag import _decode_all_independently
+    assert {t: len(v) for t, v in _decode_all_independently(rec).items()} == {t: len(v) for t, v in got.items()}
     # the registration node's cloud is the offline one, point for point
     from grape_yield_ros.core.params import load_params_file
     from grape_yield_ros.core.pipeline import Pipeline
