@@ -53,3 +53,20 @@ def test_frame_decoder_refuses_depth_that_is_not_metres():
     msg = t.new("grape_yield_msgs/msg/Frame", depth=numpy_to_image(t, np.ones((4, 4), np.uint16), "16UC1"))
     with pytest.raises(ConversionError, match="32FC1"):
         FrameDecoder()(msg)
+
+
+def test_frame_meta_carries_the_frame_without_its_images():
+    from grape_yield_ros.bag.reader import FrameReader
+    from grape_yield_ros.messages.conversions import rosbags_types
+    from grape_yield_ros.messages.frame import T_FRAME, FrameDecoder, frame_to_msg
+
+    t = rosbags_types()
+    f = next(iter(FrameReader(BAGS / "note10_field.mcap")))
+    full = t.typestore.serialize_cdr(frame_to_msg(t, f), T_FRAME)
+    raw = t.typestore.serialize_cdr(frame_to_msg(t, f, images=False), T_FRAME)
+    assert len(raw) < 10_000 < 1_000_000 < len(full)
+    g = FrameDecoder()(t.typestore.deserialize_cdr(raw, T_FRAME))
+    assert g.depth_m.shape == (0, 0) and g.confidence is None and g.color_compressed is None and g.color is None
+    assert g.calibration.to_dict() == f.calibration.to_dict()
+    assert (g.index, g.stamp_ns, g.color_stamp_ns, g.color_frame_id) == (f.index, f.stamp_ns, f.color_stamp_ns,
+                                                                         f.color_frame_id)

@@ -32,22 +32,27 @@ def _image(t, arr, stamp_ns: int, frame_id: str):
     return numpy_to_image(t, a, enc, stamp_ns=stamp_ns, frame_id=frame_id)
 
 
-def frame_to_msg(types: MessageTypes | None, frame):
-    """Frame -> ``grape_yield_msgs/msg/Frame`` (header: the depth image's stamp and frame id)."""
+def frame_to_msg(types: MessageTypes | None, frame, images: bool = True):
+    """Frame -> ``grape_yield_msgs/msg/Frame`` (header: the depth image's stamp and frame id).
+
+    ``images=False``: the frame's metadata only (``frame/meta``: index, stamps, frame ids,
+    calibration, fix, IMU), its images left empty (depth width 0; the colour's header and format
+    kept, its data empty), for stages that read no pixels of the frame."""
     t = _types(types)
     cal = frame.calibration
     ds, fid = int(frame.stamp_ns), frame.depth_frame_id
     cs = int(frame.color_stamp_ns if frame.color_stamp_ns is not None else ds)
     kw = {}
     if frame.color_compressed is not None:
-        kw["color_compressed"] = bytes_to_compressed(t, frame.color_compressed, frame.color_format or "jpeg",
-                                                     stamp_ns=cs, frame_id=frame.color_frame_id)
+        kw["color_compressed"] = bytes_to_compressed(t, frame.color_compressed if images else b"",
+                                                     frame.color_format or "jpeg", stamp_ns=cs,
+                                                     frame_id=frame.color_frame_id)
         kw["color"] = t.new("sensor_msgs/msg/Image", header=make_header(t, cs, frame.color_frame_id))
     else:
         kw["color_compressed"] = t.new("sensor_msgs/msg/CompressedImage", header=make_header(t, cs, frame.color_frame_id),
                                        format="", data=np.zeros(0, np.uint8))
         kw["color"] = (numpy_to_image(t, np.ascontiguousarray(frame.color), "bgr8", stamp_ns=cs,
-                                      frame_id=frame.color_frame_id) if frame.color is not None
+                                      frame_id=frame.color_frame_id) if frame.color is not None and images
                        else t.new("sensor_msgs/msg/Image", header=make_header(t, cs, frame.color_frame_id)))
     fix = frame.extras.get("fix")   # the assembler's {"stamp_ns", "latitude", "longitude", "altitude"}
     if fix is not None:
@@ -57,9 +62,11 @@ def frame_to_msg(types: MessageTypes | None, frame):
         imu = make_imu(t, int(imu["stamp_ns"]), "", imu["linear_acceleration"], imu["angular_velocity"])
     return t.new(
         T_FRAME, header=make_header(t, ds, fid), index=int(frame.index), profile=str(frame.profile),
-        depth=_image(t, np.asarray(frame.depth_m, dtype=np.float32), ds, fid),
-        confidence=_image(t, None if frame.confidence is None else np.asarray(frame.confidence, np.float32), ds, fid),
-        ir=_image(t, frame.ir, ds, fid),
+        depth=_image(t, np.asarray(frame.depth_m, dtype=np.float32) if images else np.zeros((0, 0), np.float32),
+                     ds, fid),
+        confidence=_image(t, None if frame.confidence is None or not images
+                          else np.asarray(frame.confidence, np.float32), ds, fid),
+        ir=_image(t, frame.ir if images else None, ds, fid),
         color_info=model_to_camera_info(t, cal.color, stamp_ns=cs, frame_id=frame.color_frame_id),
         depth_info=model_to_camera_info(t, cal.depth, stamp_ns=ds, frame_id=fid),
         r=np.asarray(cal.R, dtype=np.float64).reshape(9), t=np.asarray(cal.T, dtype=np.float64).reshape(3),
@@ -100,7 +107,7 @@ class FrameDecoder:
     def __call__(self, msg):
         from ..core.types import Frame
 
-        depth = image_to_numpy(msg.depth, copy=True)
+        depth = image_to_numpy(msg.depth, copy=True)   # 0x0 in a frame/meta message
         if depth.dtype != np.float32 or depth.ndim != 2:
             raise ConversionError(f"Frame.depth must be 32FC1, got {msg.depth.encoding!r}", field="depth.encoding",
                                   value=str(msg.depth.encoding))
@@ -108,8 +115,9 @@ class FrameDecoder:
         ir = image_to_numpy(msg.ir, copy=True) if int(msg.ir.width) else None
         kw = {}
         if str(msg.color_compressed.format):
-            kw = {"color_compressed": compressed_bytes(msg.color_compressed),
-                  "color_format": compressed_format(msg.color_compressed)}
+            if len(msg.color_compressed.data):   # (empty in a frame/meta message)
+                kw = {"color_compressed": compressed_bytes(msg.color_compressed),
+                      "color_format": compressed_format(msg.color_compressed)}
             chead = msg.color_compressed.header
         elif int(msg.color.width):
             kw = {"color": image_to_bgr(msg.color)}

@@ -31,8 +31,10 @@ TOPIC_DETECTIONS = "/grape/detections"
 TOPIC_BERRIES = "/grape/berries"
 TOPIC_MARKERS = "/grape/berries/markers"
 TOPIC_YIELD = "/grape/yield"
-#: internal topics of the graph: the ingest node's frames, the depth berries, the berries before sizing
+#: internal topics of the graph: the ingest node's frames (and their metadata without the images), the
+#: depth berries, the berries before sizing
 TOPIC_FRAME = "/grape/frame"
+TOPIC_FRAME_META = "/grape/frame/meta"
 TOPIC_DEPTH_BERRIES = "/grape/berries/depth"
 TOPIC_SNAPPED = "/grape/berries/snapped"
 

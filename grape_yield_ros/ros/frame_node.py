@@ -71,12 +71,15 @@ class FrameNode(Node):
             qos = TF_STATIC_QOS if topic == P.TF_STATIC_TOPIC else qos_profile_sensor_data
             self._subs.append(self.create_subscription(cls, topic, self._callback(topic), qos))
         self._last_msg_ns = 0
+        # runs only while a pair waits (an idle 10 ms timer costs the executor a wake-up each time)
         self._settle_timer = self.create_timer(0.01, self._settle)
+        self._settle_timer.cancel()
         self.get_logger().info(f"profile {self.profile.name}: listening on {len(self._subs)} topics")
 
     def _settle(self) -> None:
         wait_ms = self.cfg.params.ingest.live_settle_ms
         if not wait_ms or not self.assembler.pending:
+            self._settle_timer.cancel()
             return
         if (self.get_clock().now().nanoseconds - self._last_msg_ns) * 1e-6 < wait_ms:
             return
@@ -95,6 +98,8 @@ class FrameNode(Node):
                 frames = self.assembler.push(topic, msg, now)
                 if self.cfg.params.ingest.live_commit_ahead and self.assembler.pending:
                     frames += self.assembler.commit_ahead()
+                if self.assembler.pending and self._settle_timer.is_canceled():
+                    self._settle_timer.reset()
             except GrapeYieldError as exc:
                 self.get_logger().error(f"{topic}: {exc}", throttle_duration_sec=5.0)
                 return

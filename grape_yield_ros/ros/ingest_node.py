@@ -4,7 +4,8 @@ Subscribes to the profile's colour, depth, confidence/IR, camera_info, fix, IMU 
 ``/tf_static`` topics (contract section 1: a live driver, or ``grape-yield replay``), decodes
 DEPTH16/16UC1/32FC1, pairs colour and depth by stamp (:class:`~..messages.assembler.FrameAssembler`,
 the same as the bag reader's) and publishes each pair on ``frame`` (relative: ``/grape/frame`` in
-the graph) with the depth image's header. Frames are numbered in arrival order; the stage nodes
+the graph) with the depth image's header, and its metadata without the images on ``frame/meta`` (for stages
+that read no pixels of the frame). Frames are numbered in arrival order; the stage nodes
 count the gaps in that numbering as dropped frames.
 """
 
@@ -13,7 +14,7 @@ from __future__ import annotations
 import sys
 
 from ..messages.frame import T_FRAME, frame_to_msg
-from ..messages.results import TOPIC_FRAME, relative
+from ..messages.results import TOPIC_FRAME, TOPIC_FRAME_META, relative
 from .frame_node import FrameNode, final_log, spin_node
 from .stage_node import STAGE_QOS
 
@@ -22,9 +23,11 @@ class IngestNode(FrameNode):
     def __init__(self, **kw):
         super().__init__("ingest", (), **kw)
         self.pub_frame = self.create_publisher(self.types.cls(T_FRAME), relative(TOPIC_FRAME), STAGE_QOS)
+        self.pub_meta = self.create_publisher(self.types.cls(T_FRAME), relative(TOPIC_FRAME_META), STAGE_QOS)
         self.frames_out = 0
 
     def on_frame(self, frame) -> None:
+        self.pub_meta.publish(frame_to_msg(self.types, frame, images=False))
         self.pub_frame.publish(frame_to_msg(self.types, frame))
         self.frames_out += 1
         if self.frames_out == 1:

@@ -1,5 +1,5 @@
 """``snapping``: YOLO boxes onto the depth, and the depth berries beside them (paper s.4.4 and its
-future work): Frame + ``depth/filtered`` + ``berries/depth`` (+ ``detections``) -> ``berries/snapped``,
+future work): ``frame/meta`` + ``depth/filtered`` + ``berries/depth`` (+ ``detections``) -> ``berries/snapped``,
 the frame's berries at the prior radius, before sizing; the depth image's header.
 
 Parameter ``detector`` (read-only; contract: ``process --detector``): ``fused`` (the default) snaps
@@ -17,7 +17,8 @@ from ..core.pipeline import DETECTORS, Pipeline
 from ..errors import ParameterError
 from ..messages.conversions import image_to_numpy
 from ..messages.results import (T_BERRIES, T_DETECTIONS, T_IMAGE, TOPIC_DEPTH_BERRIES, TOPIC_DETECTIONS,
-                                TOPIC_FILTERED, TOPIC_SNAPPED, berries_from_msg, berries_msg, detections_from_msg)
+                                TOPIC_FILTERED, TOPIC_FRAME_META, TOPIC_SNAPPED, berries_from_msg, berries_msg,
+                                detections_from_msg)
 from .frame_node import spin_node
 from .stage_node import StageNode, color_stamp, depth_stamp
 
@@ -48,7 +49,7 @@ class SnappingNode(StageNode):
                   "depth_berries": (TOPIC_DEPTH_BERRIES, T_BERRIES, depth_stamp)}
         if detector != "peaks":
             inputs["detections"] = (TOPIC_DETECTIONS, T_DETECTIONS, color_stamp)
-        super().__init__("snapping", inputs, **kw)
+        super().__init__("snapping", inputs, frame_topic=TOPIC_FRAME_META, **kw)   # calibration, no pixels
         self.detector = _detector_param(self)
         self.on_params(self.cfg.params)
         self.pub_berries = self.pub(T_BERRIES, TOPIC_SNAPPED)

@@ -47,9 +47,11 @@ class StageNode(Node):
     """A node fed with joined frames. ``inputs``: name -> (topic, msgtype, stamp of the
     frame that piece carries: :func:`depth_stamp` or :func:`color_stamp`). Subclasses implement
     ``on_frame(frame, pieces)``, where ``frame`` is the decoded
-    :class:`~grape_yield_ros.core.types.Frame` and ``pieces`` the input messages by name."""
+    :class:`~grape_yield_ros.core.types.Frame` and ``pieces`` the input messages by name.
+    ``frame_topic``: ``frame``, or ``frame/meta`` for a stage that reads no pixels of the frame
+    (its Frame then has a 0x0 depth and no colour)."""
 
-    def __init__(self, name: str, inputs: dict | None = None, **kw):
+    def __init__(self, name: str, inputs: dict | None = None, frame_topic: str = TOPIC_FRAME, **kw):
         kw.setdefault("namespace", "")
         super().__init__(name, **kw)
         self.cfg = NodeParams(self, SECTIONS, on_change=self._params_changed)
@@ -61,7 +63,8 @@ class StageNode(Node):
         self.dropped = 0
         self.stage_ms: list[float] = []
         self._last_index = None
-        self._subs = [self.create_subscription(self.types.cls(T_FRAME), relative(TOPIC_FRAME), self._on_frame_msg, STAGE_QOS)]
+        self._subs = [self.create_subscription(self.types.cls(T_FRAME), relative(frame_topic), self._on_frame_msg,
+                                               STAGE_QOS)]
         for n, (topic, msgtype, _) in self.inputs.items():
             self._subs.append(self.create_subscription(self.types.cls(msgtype), relative(topic), self._piece_cb(n),
                                                         STAGE_QOS))

@@ -1,4 +1,4 @@
-"""``yield``: Frame + ``berries`` -> ``yield``: the frame's berry count, mean radius, volume, mass and
+"""``yield``: ``frame/meta`` + ``berries`` -> ``yield``: the frame's berry count, mean radius, volume, mass and
 radius histogram, and the running totals since the node started, counting each berry once (frames
 that show one bunch, registered onto each other, count its berries once: :mod:`..core.views`,
 as ``process`` counts its totals)."""
@@ -9,14 +9,16 @@ import sys
 
 from ..core.pipeline import Pipeline
 from ..core.views import DistinctBerries
-from ..messages.results import T_BERRIES, T_YIELD, TOPIC_BERRIES, TOPIC_YIELD, berries_from_msg, yield_msg
+from ..messages.results import (T_BERRIES, T_YIELD, TOPIC_BERRIES, TOPIC_FRAME_META, TOPIC_YIELD, berries_from_msg,
+                                yield_msg)
 from .frame_node import spin_node
 from .stage_node import StageNode, depth_stamp
 
 
 class YieldNode(StageNode):
     def __init__(self, **kw):
-        super().__init__("yield", {"berries": (TOPIC_BERRIES, T_BERRIES, depth_stamp)}, **kw)
+        super().__init__("yield", {"berries": (TOPIC_BERRIES, T_BERRIES, depth_stamp)}, frame_topic=TOPIC_FRAME_META,
+                         **kw)
         self.figures: list = []
         self.on_params(self.cfg.params)
         self.pub_yield = self.pub(T_YIELD, TOPIC_YIELD)
