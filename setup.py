@@ -30,7 +30,7 @@ setup(
     ],
     python_requires=">=3.10",
     install_requires=["numpy", "scipy", "opencv-python-headless", "onnxruntime", "pyyaml", "rosbags", "mcap",
-                      "numba", "foxglove-sdk"],
+                      "numba", "foxglove-sdk", "dask", "distributed"],
     extras_require={
         # Training only: never imported by the runtime. ultralytics is AGPL-3.0. torch 2.14.1 with
         # torchvision 0.29.1 (pip takes both from local disk for Python 3.11 here; torchvision from

@@ -29,6 +29,7 @@ COMMANDS = (
     "robustness",
     "graph",
     "replay",
+    "batch",
 )
 
 

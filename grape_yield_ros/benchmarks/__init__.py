@@ -38,6 +38,7 @@ MODULES: tuple[str, ...] = (
     "yolo",
     "sizing",
     "graph",
+    "batch",
 )
 
 NOT_INSTALLED = "anchor not installed: "
