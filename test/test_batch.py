@@ -110,3 +110,30 @@ def test_batch_refuses_inputs_it_cannot_use(tmp_path):
     r = subprocess.run(_cli("batch", tmp_path / "empty", "-o", tmp_path / "o"), capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 2 and "no bags" in r.stderr
+
+
+def test_batch_on_an_existing_scheduler(tmp_path, season_bags):
+    """`dask scheduler` + `dask worker` as the README says, on this machine, then `batch --scheduler`."""
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    dask = Path(sys.executable).parent / "dask"
+    addr = f"tcp://127.0.0.1:{port}"
+    sched = subprocess.Popen([dask, "scheduler", "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    worker = subprocess.Popen([dask, "worker", addr, "--nthreads", "1", "--host", "127.0.0.1", "--no-dashboard"],
+                              env={**os.environ, "OMP_NUM_THREADS": "1"}, stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        r = subprocess.run(_cli("batch", season_bags / "b.mcap", "-o", tmp_path / "o", "--scheduler", addr, *ARGS),
+                           capture_output=True, text=True, timeout=180)
+    finally:
+        for p in (worker, sched):
+            p.terminate()
+            p.wait(timeout=30)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads((tmp_path / "o" / "season.json").read_text())
+    assert doc["engine"]["scheduler"] == addr and doc["bags"][0]["status"] == "done"
+    assert doc["totals"]["berry_count"] > 0
