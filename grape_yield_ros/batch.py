@@ -9,7 +9,8 @@ again on another worker. The season's files (``season.csv``, ``season.geojson``,
 are then made from the bags' own ``summary.json`` files and written atomically.
 
 Engines: a LocalCluster on 127.0.0.1 (``workers`` processes, one thread each, the thread pools of
-OpenCV, numba, OpenMP and onnxruntime capped at one thread per worker, no dashboard unless asked)
+OpenCV, numba, OpenMP and onnxruntime capped at one thread per worker (:func:`worker_params`), no
+dashboard unless asked)
 or an existing cluster (``scheduler``, e.g. ``tcp://host:8786``; the bags must then be readable
 at the same path from every worker).
 """
@@ -31,8 +32,7 @@ from .errors import GrapeYieldError
 log = logging.getLogger("grape-yield.batch")
 
 #: environment of each LocalCluster worker: one thread per pool (workers do not fight over cores)
-WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1",
-              "GRAPE_YIELD_THREADS": "1"}
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1"}
 SEASON_CSV_COLUMNS = ["bag", "block", "frame", "stamp_ns", "latitude", "longitude", "berry_count", "mass_g"]
 
 
@@ -88,6 +88,20 @@ def is_complete(folder: Path) -> bool:
 
 
 # ----------------------------------------------------------------------------------------------- worker
+def worker_params(params_file, out: Path) -> Path:
+    """The params file the workers run ``process`` with: the user's (or the defaults), with
+    ``yolo.threads`` 1 where it was 0 (onnxruntime's own default is a thread per core, and the
+    workers would fight over them). Written to ``OUT/batch_params.yaml``, atomically."""
+    from .core.params import PipelineParams, dump_params_file, load_params_file
+
+    params = load_params_file(params_file) if params_file else PipelineParams.defaults()
+    if params.yolo.threads == 0:
+        params = params.replace(**{"yolo.threads": 1})
+    path = out / "batch_params.yaml"
+    _write_atomic(path, "# the parameters of every bag of this batch (grape-yield batch)\n" + dump_params_file(params))
+    return path
+
+
 def cap_threads() -> None:
     """One thread for OpenCV and numba in this process (a batch worker)."""
     try:
@@ -270,12 +284,16 @@ def local_cluster(workers: int, dashboard: str | None = None):
 
 
 def run_batch(inputs, out, *, workers: int = 2, scheduler: str | None = None, force: bool = False,
-              process_args: list[str] = (), blocks_csv=None, block_polygons=None, dashboard: str | None = None,
-              progress=None) -> dict:
-    """Every bag of ``inputs`` through ``process`` (see the module docstring); returns season.json's
-    content. ``progress``: a :class:`~grape_yield_ros.commands.progress.Progress` over the bags."""
+              params_file=None, process_args: list[str] = (), blocks_csv=None, block_polygons=None,
+              dashboard: str | None = None, progress=None) -> dict:
+    """Every bag of ``inputs`` through ``process`` (see the module docstring) with ``params_file``
+    (:func:`worker_params`) and ``process_args``; returns season.json's content. ``progress``: a
+    :class:`~grape_yield_ros.commands.progress.Progress` over the bags."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise GrapeYieldError(f"{out}: cannot make the output directory: {exc}") from None
     if not os.access(out, os.W_OK):
         raise GrapeYieldError(f"{out}: output directory is not writable")
     bags = find_bags(inputs)
@@ -293,6 +311,7 @@ def run_batch(inputs, out, *, workers: int = 2, scheduler: str | None = None, fo
         else:
             todo.append(e)
     log.info("%d bags: %d to do, %d done before", len(entries), len(todo), len(entries) - len(todo))
+    process_args = ["--params-file", str(worker_params(params_file, out).resolve()), *process_args]
     t0 = time.perf_counter()
     frames = 0
     engine = {"scheduler": scheduler or f"LocalCluster, {workers} workers x 1 thread, 127.0.0.1"}

@@ -42,17 +42,16 @@ def run(args) -> int:
     if args.workers < 1:
         raise GrapeYieldError(f"--workers must be at least 1, got {args.workers}")
     passed = []
-    for opt in ("detector", "params_file", "calibration", "sizing"):
+    for opt in ("detector", "calibration", "sizing"):
         v = getattr(args, opt)
         if v is not None:
-            passed += [f"--{opt.replace('_', '-')}", str(Path(v).resolve()) if opt in ("params_file", "calibration")
-                       else v]
+            passed += [f"--{opt}", str(Path(v).resolve()) if opt == "calibration" else v]
     passed += [f for f, on in (("--no-mcap", args.no_mcap), ("--report", args.report)) if on]
     n = len(find_bags(args.inputs))
     progress = Progress(n, "bags", stream=sys.stderr)
     try:
         doc = run_batch(args.inputs, args.out, workers=args.workers, scheduler=args.scheduler, force=args.force,
-                        process_args=passed, blocks_csv=args.blocks, block_polygons=args.block_polygons,
+                        params_file=args.params_file, process_args=passed, blocks_csv=args.blocks, block_polygons=args.block_polygons,
                         dashboard=args.dashboard, progress=progress)
     finally:
         progress.close()
