@@ -249,3 +249,64 @@ def test_slow_stage_drops_old_frames_and_a_stalled_subscriber_never_blocks_inges
     done, dropped = int(m.group(1)), int(m.group(2))
     assert dropped > 0 and done + dropped == frames, (done, dropped)
     assert "dropped (keep last" in logs["depth_peaks"]
+
+
+def test_every_node_killed_in_turn_restarts_and_resumes(dds_environ, dds_env):
+    """Issue 14's kill and restart: each node of the full graph in turn gets SIGKILL mid-replay and
+    is started again; the others keep running, and the restarted node's output comes back."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    from grape_yield_ros.ros import graph as G
+    from grape_yield_ros.ros.replay import Recorder, Replayer
+
+    out_of = {"ingest": "/grape/depth/filtered", "depth_peaks": "/grape/depth/filtered", "registration": "/grape/points",
+              "detector": "/grape/detections", "snapping": "/grape/berries", "berry_model": "/grape/berries",
+              "yield": "/grape/yield"}
+    procs = _graph(dds_env)
+    extra = []
+    rclpy.init()
+    try:
+        rep = Replayer(BAG, rate=1.0, loop=True, period_s=0.5)
+        rec = Recorder(None)
+        ex = SingleThreadedExecutor()
+        ex.add_node(rep)
+        ex.add_node(rec)
+        t_end = time.monotonic() + 90
+        while not rec.graph_up() and time.monotonic() < t_end:
+            ex.spin_once(timeout_sec=0.1)
+        assert rec.graph_up()
+        plan = list(G.NODES)
+        state = {"i": 0, "phase": "warm", "t": time.monotonic(), "count": 0}
+        resumed = {}
+
+        def spin(timeout):
+            ex.spin_once(timeout_sec=timeout)
+            if state["i"] >= len(plan):
+                return
+            name = plan[state["i"]]
+            n_out = len(rec.arrivals[out_of[name]])
+            if state["phase"] == "warm" and n_out >= 2:
+                procs[name].kill()
+                procs[name].wait()
+                extra.append(procs[name])
+                procs.update(_graph(dds_env, [name]))
+                state.update(phase="restarted", t=time.monotonic(), count=n_out)
+            elif state["phase"] == "restarted" and n_out >= state["count"] + 2:
+                resumed[name] = round(time.monotonic() - state["t"], 1)
+                assert all(p.poll() is None for p in procs.values()), {n: p.poll() for n, p in procs.items()}
+                state.update(i=state["i"] + 1, phase="next")
+                for topic in rec.arrivals:          # the next node counts from here
+                    rec.arrivals[topic].clear()
+                state["phase"] = "warm"
+            elif time.monotonic() - state["t"] > 60 and state["phase"] == "restarted":
+                raise AssertionError(f"{name} did not resume within 60 s")
+
+        rep.run(spin=spin, stop=lambda: state["i"] >= len(plan) or rep.passes > 60)
+    finally:
+        rclpy.try_shutdown()
+        codes, logs = _stop(procs)
+    print("resumed after (s):", resumed)
+    assert set(resumed) == set(G.NODES), resumed
+    for n, log in logs.items():
+        assert "Traceback" not in log, (n, log)
