@@ -310,3 +310,15 @@ def test_every_node_killed_in_turn_restarts_and_resumes(dds_environ, dds_env):
     assert set(resumed) == set(G.NODES), resumed
     for n, log in logs.items():
         assert "Traceback" not in log, (n, log)
+
+
+def test_soak_memory_stays_flat(dds_environ):
+    """Issue 14's soak, in minutes: the full graph fed the sample in a loop at 5 Hz; resident memory
+    of all its processes grows < 5 % after warm-up (`bench --soak` runs it for an hour)."""
+    from grape_yield_ros.benchmarks.graph import soak
+
+    r = soak(50, domain=dds_environ)
+    print({k: v for k, v in r.items() if k != "rss"})
+    assert len(r["rss"]) >= 40 and r["frames"] >= 150
+    assert r["rss_growth_pct"] < 5.0, r["rss"]
+    assert r["dropped"] <= 0.1 * r["frames"], r

@@ -36,10 +36,13 @@ def _percentile(x, q):
 
 
 def run_graph(detector: str, cloud: bool, extra_params: list[str], passes: int, executor: str | None = None,
-              log_to=None, warmup: int = 1) -> dict:
+              log_to=None, warmup: int = 1, soak_s: float | None = None, domain: int | None = None) -> dict:
     """Start the graph (one process per node, or with ``executor`` all in one process on that
     executor), replay the re-timed sample ``warmup + passes`` times, return the latencies (ms) and
-    the frames that got no answer, of the last ``passes``."""
+    the frames that got no answer, of the last ``passes``. ``soak_s``: replay for that long
+    instead (``passes`` ignored), and sample the graph's resident memory (all its processes) once
+    a second: ``rss`` [(seconds since the start, bytes)]. ``domain``: the ROS_DOMAIN_ID (default one
+    of 150..229 from this process's id; the tests pass the one they hold)."""
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
     from rclpy.serialization import deserialize_message
@@ -49,7 +52,7 @@ def run_graph(detector: str, cloud: bool, extra_params: list[str], passes: int, 
     from ..ros.dds import loopback_env
     from ..ros.replay import Recorder, Replayer
 
-    domain = 150 + os.getpid() % 80
+    domain = 150 + os.getpid() % 80 if domain is None else int(domain)
     env = {**os.environ, **loopback_env(domain)}
     args = G.ros_args("note10", str(config_file("note10.yaml")), detector, extra_params)
     out = open(log_to or os.devnull, "w")
@@ -90,8 +93,20 @@ def run_graph(detector: str, cloud: bool, extra_params: list[str], passes: int, 
         while time.monotonic() < t_end:
             ex.spin_once(timeout_sec=0.05)
         n_frames = len(rep.frame_stamps())
-        total = warmup + passes
-        rep.run(spin=lambda t: ex.spin_once(timeout_sec=t), stop=lambda: rep.passes >= total)
+        rss = []
+        t_start = time.monotonic()
+
+        def spin(t):
+            ex.spin_once(timeout_sec=t)
+            now = time.monotonic() - t_start
+            if soak_s is not None and (not rss or now - rss[-1][0] >= 1.0):
+                rss.append((now, _rss(procs)))
+        if soak_s is None:
+            total = warmup + passes
+            rep.run(spin=spin, stop=lambda: rep.passes >= total)
+        else:
+            rep.run(spin=spin, stop=lambda: time.monotonic() - t_start >= soak_s)
+            total = rep.passes + 1
         t_end = time.monotonic() + 5.0
         while time.monotonic() < t_end and len(recv) < n_frames * total:
             ex.spin_once(timeout_sec=0.05)
@@ -100,11 +115,68 @@ def run_graph(detector: str, cloud: bool, extra_params: list[str], passes: int, 
         frames = sorted(s + k * rep.length_ns for s in rep.frame_stamps() for k in range(total))
         measured = frames[n_frames * warmup:]
         lat = [1e3 * (recv[s] - sent[s]) for s in measured if s in recv and s in sent]
+        if soak_s is not None:   # the last pass may have stopped part way
+            measured = [s for s in measured if s in sent]
+            lat = [1e3 * (recv[s] - sent[s]) for s in measured if s in recv]
         return {"latency_ms": lat, "frames": len(measured), "answered": len(lat), "dropped": len(measured) - len(lat),
-                "warmup_ms": [1e3 * (recv[s] - sent[s]) for s in frames[:n_frames * warmup] if s in recv]}
+                "warmup_ms": [1e3 * (recv[s] - sent[s]) for s in frames[:n_frames * warmup] if s in recv],
+                "rss": rss}
     finally:
         rclpy.try_shutdown(context=ctx)
         G.stop(procs)
+
+
+def _rss(procs) -> int:
+    """Resident memory of the graph's processes and their children, bytes."""
+    import psutil
+
+    total = 0
+    for p in procs.values():
+        try:
+            pp = psutil.Process(p.pid)
+            total += pp.memory_info().rss + sum(c.memory_info().rss for c in pp.children(recursive=True))
+        except psutil.Error:
+            pass
+    return total
+
+
+def rss_growth(rss, warmup_fraction: float = 0.25) -> float:
+    """Growth of resident memory after warm-up, percent: the mean of the last tenth of the samples
+    against the mean of the tenth that follows the warm-up."""
+    import numpy as np
+
+    v = np.array([b for _, b in rss], float)
+    if v.size < 20:
+        return float("nan")
+    k = max(2, v.size // 10)
+    w = int(v.size * warmup_fraction)
+    base = v[w:w + k].mean()
+    return float(100.0 * (v[-k:].mean() - base) / base)
+
+
+def soak(seconds: float, log_to=None, domain: int | None = None) -> dict:
+    """The full graph (a process per node) fed the re-timed sample in a loop for ``seconds``:
+    latency percentiles and resident memory growth after warm-up."""
+    r = run_graph("fused", True, [], 0, soak_s=seconds, log_to=log_to, warmup=2, domain=domain)
+    lat = r["latency_ms"]
+    pct = {f"p{q}_ms": _num(_percentile(lat, q)) for q in (50, 95, 99)} if lat else {}
+    return {"seconds": seconds, "frames": r["frames"], "dropped": r["dropped"], **pct,
+            "rss_start_mb": _num(r["rss"][0][1] / 2**20) if r["rss"] else None,
+            "rss_end_mb": _num(r["rss"][-1][1] / 2**20) if r["rss"] else None,
+            "rss_growth_pct": _num(rss_growth(r["rss"])), "rss": r["rss"]}
+
+
+def soak_figures(seconds: float) -> list[dict]:
+    """``bench --soak``: ``graph_soak_rss_growth_pct`` and ``graph_soak_p95_ms``."""
+    r = soak(seconds)
+    m = machine()
+    note = (f"full graph, a process per node, the note10 sample at {1 / PERIOD_S:.0f} Hz in a loop for "
+            f"{seconds:.0f} s: {r['frames']} frames, {r['dropped']} without an answer")
+    return [figure("graph_soak_rss_growth_pct", r["rss_growth_pct"], "%", "—", machine=m,
+                   rss_start_mb=r["rss_start_mb"], rss_end_mb=r["rss_end_mb"], note=note + "; resident memory of "
+                   "all the graph's processes, the last tenth of the samples against the tenth after warm-up"),
+            figure("graph_soak_p95_ms", r.get("p95_ms", float("nan")), "ms", "—", machine=m, p50_ms=r.get("p50_ms"),
+                   p99_ms=r.get("p99_ms"), dropped_frames=r["dropped"], frames=r["frames"], note=note)]
 
 
 def figures(quick: bool) -> list[dict]:

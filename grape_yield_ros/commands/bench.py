@@ -9,6 +9,9 @@ def add_arguments(p):
     p.add_argument("--json", metavar="OUT.json", help="also write the figures as a JSON list")
     p.add_argument("--only", nargs="+", metavar="NAME", default=None,
                    help="only these figures (exact names or shell patterns such as 'registration*')")
+    p.add_argument("--soak", nargs="?", type=float, const=3600.0, default=None, metavar="S",
+                   help="also the soak: the full graph fed the sample in a loop for S seconds (default an hour), "
+                        "resident memory and latency percentiles")
     p.add_argument("--threads", type=int, default=None,
                    help="cap thread pools at this many (default and maximum: the usable cores)")
 
@@ -23,6 +26,10 @@ def run(args) -> int:
     n = benchmarks.limit_threads(args.threads)
     print(f"# {benchmarks.machine()}; thread pools capped at {n}", file=sys.stderr)
     figs = benchmarks.run(quick=args.quick, only=args.only, log=lambda m: print(m, file=sys.stderr))
+    if args.soak:
+        from ..benchmarks.graph import soak_figures
+        print(f"soak: {args.soak:.0f} s ...", file=sys.stderr)
+        figs += soak_figures(args.soak)
     print(benchmarks.format_table(figs))
     if args.json:
         tmp = f"{args.json}.tmp"
