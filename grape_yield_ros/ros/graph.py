@@ -124,12 +124,12 @@ def spawn(names: list[str], args: list[str], env: dict | None = None, **popen) -
 
 
 def stop(procs: dict[str, subprocess.Popen], timeout: float = 10.0) -> dict[str, int]:
-    """SIGINT every process, then wait (SIGKILL after ``timeout``); their exit codes."""
-    for p in procs.values():
-        if p.poll() is None:
-            p.send_signal(signal.SIGINT)
+    """Stop the processes one after the other in their order (data flow: the ingest first, while its
+    subscribers still take what it sent): SIGINT, then SIGKILL after ``timeout``. Their exit codes."""
     codes = {}
     for n, p in procs.items():
+        if p.poll() is None:
+            p.send_signal(signal.SIGINT)
         try:
             codes[n] = p.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
