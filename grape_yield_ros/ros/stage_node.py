@@ -14,6 +14,7 @@ node gave each frame tells how many were skipped, and the node says so (``droppe
 
 from __future__ import annotations
 
+import collections
 import time
 
 from rclpy.node import Node
@@ -52,7 +53,6 @@ class StageNode(Node):
     (its Frame then has a 0x0 depth and no colour)."""
 
     def __init__(self, name: str, inputs: dict | None = None, frame_topic: str = TOPIC_FRAME, **kw):
-        kw.setdefault("namespace", "")
         super().__init__(name, **kw)
         self.cfg = NodeParams(self, SECTIONS, on_change=self._params_changed)
         self.types = rclpy_types()
@@ -61,7 +61,7 @@ class StageNode(Node):
         self.decode = FrameDecoder()
         self.frames_done = 0
         self.dropped = 0
-        self.stage_ms: list[float] = []
+        self.stage_ms: collections.deque = collections.deque(maxlen=10000)   # the recent ones: bounded
         self._last_index = None
         self._subs = [self.create_subscription(self.types.cls(T_FRAME), relative(frame_topic), self._on_frame_msg,
                                                STAGE_QOS)]
@@ -103,12 +103,13 @@ class StageNode(Node):
             self.get_logger().debug(f"frame {index}: {ms:.1f} ms")
 
     def summary(self) -> str:
-        """One line: frames done, the stage's median and worst time, frames dropped before it."""
+        """One line: frames done, the stage's median and worst time (of the last 10,000), and the frames
+        dropped (the gaps in the frame numbers: lost here, in the join, or before this stage)."""
         import statistics
 
         t = self.stage_ms
         return (f"{self.frames_done} frames, stage {statistics.median(t):.1f} ms median, {max(t):.1f} ms max; "
-                f"{self.dropped + self.join.dropped} dropped" if t else f"no frames; {self.dropped} dropped")
+                f"{self.dropped} dropped" if t else f"no frames; {self.dropped} dropped")
 
     def destroy_node(self):
         if not getattr(self, "_summarised", False) and hasattr(self, "join"):
