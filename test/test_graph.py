@@ -247,7 +247,9 @@ def test_slow_stage_drops_old_frames_and_a_stalled_subscriber_never_blocks_inges
     m = re.search(r"\[grape\.depth_peaks\]: (\d+) frames, .*; (\d+) dropped", logs["depth_peaks"])
     assert m, logs["depth_peaks"]
     done, dropped = int(m.group(1)), int(m.group(2))
-    assert dropped > 0 and done + dropped == frames, (done, dropped)
+    # every frame is either done or counted as dropped (the last one or two may still be in flight when
+    # the replay stops: they are neither)
+    assert dropped > 0 and frames - 2 <= done + dropped <= frames, (done, dropped)
     assert "dropped (keep last" in logs["depth_peaks"]
 
 
