@@ -247,8 +247,8 @@ def test_slow_stage_drops_old_frames_and_a_stalled_subscriber_never_blocks_inges
     m = re.search(r"\[grape\.depth_peaks\]: (\d+) frames, .*; (\d+) dropped", logs["depth_peaks"])
     assert m, logs["depth_peaks"]
     done, dropped = int(m.group(1)), int(m.group(2))
-    # every frame is either done or counted as dropped (the last one or two may still be in flight when
-    # the replay stops: they are neither)
+    # every frame is either done or counted as dropped, but for the last one or two: a frame lost after
+    # the last one the stage took leaves no gap in the numbers to count
     assert dropped > 0 and frames - 2 <= done + dropped <= frames, (done, dropped)
     assert "dropped (keep last" in logs["depth_peaks"]
 
