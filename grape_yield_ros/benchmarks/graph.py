@@ -83,9 +83,9 @@ def run_graph(detector: str, cloud: bool, extra_params: list[str], passes: int, 
         ex.add_node(rep)
         ex.add_node(rec)
         t_end = time.monotonic() + 90
-        while not (rec.graph_up() and rep.count_subscribers(depth_topic)) and time.monotonic() < t_end:
+        while not (rec.graph_up() and rep.ingest_matched()) and time.monotonic() < t_end:
             ex.spin_once(timeout_sec=0.1)
-        if not (rec.graph_up() and rep.count_subscribers(depth_topic)):
+        if not (rec.graph_up() and rep.ingest_matched()):
             from ..errors import GrapeYieldError
             raise GrapeYieldError(f"the graph did not come up in 90 s (node exit codes: "
                                   f"{ {n: p.poll() for n, p in procs.items()} })")

@@ -62,7 +62,7 @@ def run(args) -> int:
                 ex.spin_once(timeout_sec=0.05)
             if not rec.graph_up():
                 log.warning("the graph's berry_model and yield nodes did not come up within %.0f s", args.wait)
-            t_more = time.monotonic() + 1.0   # discovery of their subscriptions by the publishers before
+            t_more = time.monotonic() + 2.0   # discovery of their subscriptions by the publishers before
             while time.monotonic() < t_more:
                 ex.spin_once(timeout_sec=0.05)
         expected = rep.frame_stamps(load_params_file(args.params_file).ingest.pair_tolerance_ms if args.params_file

@@ -103,14 +103,20 @@ class Replayer(Node):
         self.published = 0
         self.passes = 0
 
+    def ingest_matched(self) -> bool:
+        """Whether a subscriber (the ingest node) has matched this replay's depth and colour publishers."""
+        prof = self.profile
+        return all(self.pubs[t].get_subscription_count() > 0
+                   for t in (prof.depth, prof.color_compressed, prof.color_raw) if t in self.pubs)
+
     def wait_for_graph(self, timeout: float) -> bool:
-        """Wait until the ingest node subscribes to the depth topic (True) or ``timeout`` s pass."""
+        """Wait until the ingest node has matched the depth and colour publishers (True) or ``timeout``
+        s pass."""
         import rclpy
 
-        depth = self.profile.depth
         t_end = time.monotonic() + timeout
         while time.monotonic() < t_end:
-            if self.count_subscribers(depth) > 0:
+            if self.ingest_matched():
                 time.sleep(0.3)   # let the other topics of the same node match too
                 return True
             rclpy.spin_once(self, timeout_sec=0.05)
@@ -204,13 +210,14 @@ class Recorder(Node):
         self.counts = {t: 0 for t in RECORDED}
         self.answered: set[int] = set()
         self.last_msg = time.monotonic()
-        self._subs = [self.create_subscription(self.types.cls(mt), topic, self._cb(topic, mt), RECORD_QOS)
-                      for topic, mt in RECORDED.items()]
+        self._subs = {topic: self.create_subscription(self.types.cls(mt), topic, self._cb(topic, mt), RECORD_QOS)
+                      for topic, mt in RECORDED.items()}
 
     def graph_up(self) -> bool:
-        """Whether the graph's first and last stages publish (depth_peaks, berry_model, yield): their
-        subscriptions exist by then, they are made first."""
-        return all(self.count_publishers(t) > 0 for t in (TOPIC_FILTERED, TOPIC_BERRIES, TOPIC_YIELD))
+        """Whether the graph's first and last stages (depth_peaks, berry_model, yield) publish and
+        this recorder's subscriptions have matched them (their own subscriptions exist by then: they
+        are made first)."""
+        return all(self._subs[t].get_publisher_count() > 0 for t in (TOPIC_FILTERED, TOPIC_BERRIES, TOPIC_YIELD))
 
     def _cb(self, topic: str, msgtype: str):
         def cb(msg):
