@@ -2,7 +2,6 @@
 run's own), fed by `grape-yield replay`, against `grape-yield process` on the same bag."""
 
 import csv
-import os
 import subprocess
 import sys
 import time
@@ -137,8 +136,7 @@ def test_a_node_killed_mid_replay_restarts_and_the_rest_keeps_running(tmp_path, 
     import rclpy
     from rclpy.executors import SingleThreadedExecutor
 
-    from grape_yield_ros.ros import graph as G
-    from grape_yield_ros.ros.replay import Recorder, Replayer
+    from grape_yield_ros.ros.replay import Recorder, Replayer, wait_for_graph
 
     procs = _graph(dds_env, detector="peaks")
     restarted = {}
@@ -149,14 +147,7 @@ def test_a_node_killed_mid_replay_restarts_and_the_rest_keeps_running(tmp_path, 
         ex = SingleThreadedExecutor()
         ex.add_node(rep)
         ex.add_node(rec)
-        t_end = time.monotonic() + 90
-        while not rec.graph_up() and time.monotonic() < t_end:
-            ex.spin_once(timeout_sec=0.1)
-        assert rec.graph_up(), "the graph did not come up"
-        assert rep.wait_for_graph(30)
-        t_end = time.monotonic() + 2.0     # the publishers' side of discovery, between the graph's nodes too
-        while time.monotonic() < t_end:
-            ex.spin_once(timeout_sec=0.05)
+        assert wait_for_graph(ex, rep, rec, timeout=90), "the graph did not come up"
         stamps = rep.frame_stamps()
         assert stamps == [f.stamp_ns for f in _input_frames()]
         killed = {}
@@ -261,7 +252,7 @@ def test_every_node_killed_in_turn_restarts_and_resumes(dds_environ, dds_env):
     from rclpy.executors import SingleThreadedExecutor
 
     from grape_yield_ros.ros import graph as G
-    from grape_yield_ros.ros.replay import Recorder, Replayer
+    from grape_yield_ros.ros.replay import Recorder, Replayer, wait_for_graph
 
     out_of = {"ingest": "/grape/depth/filtered", "depth_peaks": "/grape/depth/filtered", "registration": "/grape/points",
               "detector": "/grape/detections", "snapping": "/grape/berries", "berry_model": "/grape/berries",
@@ -275,10 +266,7 @@ def test_every_node_killed_in_turn_restarts_and_resumes(dds_environ, dds_env):
         ex = SingleThreadedExecutor()
         ex.add_node(rep)
         ex.add_node(rec)
-        t_end = time.monotonic() + 90
-        while not rec.graph_up() and time.monotonic() < t_end:
-            ex.spin_once(timeout_sec=0.1)
-        assert rec.graph_up()
+        assert wait_for_graph(ex, rep, rec, timeout=90), "the graph did not come up"
         plan = list(G.NODES)
         state = {"i": 0, "phase": "warm", "t": time.monotonic(), "count": 0}
         resumed = {}

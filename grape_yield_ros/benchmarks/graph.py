@@ -22,7 +22,7 @@ import subprocess
 import time
 from pathlib import Path
 
-from . import figure, machine
+from . import _num, figure, machine
 
 NAMES = ("graph_latency_p95_ms", "graph_full_latency_p95_ms", "graph_full_dropped_frames")
 SAMPLE = Path(__file__).resolve().parents[2] / "bags" / "note10_field.mcap"
@@ -50,7 +50,7 @@ def run_graph(detector: str, cloud: bool, extra_params: list[str], passes: int, 
     from ..resources import config_file
     from ..ros import graph as G
     from ..ros.dds import loopback_env
-    from ..ros.replay import Recorder, Replayer
+    from ..ros.replay import Recorder, Replayer, wait_for_graph
 
     domain = 150 + os.getpid() % 80 if domain is None else int(domain)
     env = {**os.environ, **loopback_env(domain)}
@@ -82,16 +82,10 @@ def run_graph(detector: str, cloud: bool, extra_params: list[str], passes: int, 
         ex = SingleThreadedExecutor(context=ctx)
         ex.add_node(rep)
         ex.add_node(rec)
-        t_end = time.monotonic() + 90
-        while not (rec.graph_up() and rep.ingest_matched()) and time.monotonic() < t_end:
-            ex.spin_once(timeout_sec=0.1)
-        if not (rec.graph_up() and rep.ingest_matched()):
+        if not wait_for_graph(ex, rep, rec, timeout=90, settle=1.0):
             from ..errors import GrapeYieldError
             raise GrapeYieldError(f"the graph did not come up in 90 s (node exit codes: "
                                   f"{ {n: p.poll() for n, p in procs.items()} })")
-        t_end = time.monotonic() + 1.0
-        while time.monotonic() < t_end:
-            ex.spin_once(timeout_sec=0.05)
         n_frames = len(rep.frame_stamps())
         rss = []
         t_start = time.monotonic()
@@ -124,6 +118,7 @@ def run_graph(detector: str, cloud: bool, extra_params: list[str], passes: int, 
     finally:
         rclpy.try_shutdown(context=ctx)
         G.stop(procs)
+        out.close()
 
 
 def _rss(procs) -> int:
@@ -202,6 +197,3 @@ def figures(quick: bool) -> list[dict]:
                note=f"full path: input frames without /grape/berries, of {full['frames']}; " + note),
     ]
 
-
-def _num(x):
-    return float(f"{float(x):.4g}")

@@ -17,8 +17,7 @@ def add_arguments(p):
                    help="as for process: fused (default), yolo, or peaks (no detector node)")
     p.add_argument("--processes", action="store_true", help="one process per node instead of one for all")
     p.add_argument("--executor", choices=("single", "multi"), default="single",
-                   help="executor of the one-process graph (default single: the multi-threaded one measured "
-                        "30x slower here; see the README)")
+                   help="executor of the one-process graph (default single; the README compares them)")
     p.add_argument("--no-cloud", action="store_true", help="leave the registration node (the coloured cloud) out")
     p.add_argument("--foxglove", nargs="?", type=int, const=8765, default=None, metavar="PORT",
                    help="also serve the /grape topics to Foxglove over its WebSocket protocol (default port 8765)")

@@ -34,7 +34,7 @@ def run(args) -> int:
     from ..core.params import PipelineParams, load_params_file
     from ..errors import GrapeYieldError
     from ..ros.dds import apply_loopback_env
-    from ..ros.replay import Recorder, Replayer
+    from ..ros.replay import Recorder, Replayer, wait_for_graph
 
     log = logging.getLogger("grape-yield.replay")
     if args.rate < 0:
@@ -53,18 +53,9 @@ def run(args) -> int:
             rec = Recorder(args.record)
             ex.add_node(rec)
         log.info("%s: profile %s, %d messages", args.bag, rep.profile.name, len(rep.msgs))
-        if not rep.wait_for_graph(args.wait):
-            log.warning("no ingest node subscribed to %s within %.0f s: publishing anyway", rep.profile.depth,
-                        args.wait)
-        if rec is not None:
-            t_end = time.monotonic() + args.wait
-            while not rec.graph_up() and time.monotonic() < t_end:
-                ex.spin_once(timeout_sec=0.05)
-            if not rec.graph_up():
-                log.warning("the graph's berry_model and yield nodes did not come up within %.0f s", args.wait)
-            t_more = time.monotonic() + 2.0   # discovery of their subscriptions by the publishers before
-            while time.monotonic() < t_more:
-                ex.spin_once(timeout_sec=0.05)
+        if not wait_for_graph(ex, rep, rec, args.wait, settle=2.0 if rec is not None else 0.3):
+            log.warning("the graph did not come up within %.0f s (no ingest node on %s%s): publishing anyway",
+                        args.wait, rep.profile.depth, "" if rec is None else ", or no berry_model and yield")
         expected = rep.frame_stamps(load_params_file(args.params_file).ingest.pair_tolerance_ms if args.params_file
                                     else PipelineParams.defaults().ingest.pair_tolerance_ms) if rec is not None else []
         t0 = time.monotonic()

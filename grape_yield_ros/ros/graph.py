@@ -61,7 +61,7 @@ def ros_args(profile: str, params_file: str | None, detector: str, extra: list[s
 def make_executor(kind: str):
     """``single``: rclpy's SingleThreadedExecutor (the default: see the README's measurements);
     ``multi``: MultiThreadedExecutor (one thread per core). rclpy.experimental's EventsExecutor is
-    not offered: in the Kilted wheels it spun a core at 100 % and delivered no message."""
+    not offered (README: the node graph, executors)."""
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
 
     if kind == "multi":

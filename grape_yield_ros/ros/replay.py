@@ -109,19 +109,6 @@ class Replayer(Node):
         return all(self.pubs[t].get_subscription_count() > 0
                    for t in (prof.depth, prof.color_compressed, prof.color_raw) if t in self.pubs)
 
-    def wait_for_graph(self, timeout: float) -> bool:
-        """Wait until the ingest node has matched the depth and colour publishers (True) or ``timeout``
-        s pass."""
-        import rclpy
-
-        t_end = time.monotonic() + timeout
-        while time.monotonic() < t_end:
-            if self.ingest_matched():
-                time.sleep(0.3)   # let the other topics of the same node match too
-                return True
-            rclpy.spin_once(self, timeout_sec=0.05)
-        return False
-
     def _shifted(self, msgtype: str, raw: bytes, shift_ns: int):
         """The message with its header stamp moved by ``shift_ns`` (loop passes after the first)."""
         from rclpy.serialization import deserialize_message, serialize_message
@@ -192,6 +179,23 @@ class Replayer(Node):
             if not self.loop or (stop is not None and stop()):
                 return self.published
             shift += self.length_ns
+
+
+def wait_for_graph(executor, replayer: Replayer, recorder=None, timeout: float = 30.0, settle: float = 2.0) -> bool:
+    """Spin ``executor`` until the ingest node has matched the replayer's publishers and, with a
+    ``recorder``, the graph's last stages publish to it (:meth:`Recorder.graph_up`); then ``settle``
+    seconds more, for the publishers' side of discovery (between the graph's own nodes too).
+    False when ``timeout`` s passed first."""
+    def up():
+        return replayer.ingest_matched() and (recorder is None or recorder.graph_up())
+    t_end = time.monotonic() + timeout
+    while not up() and time.monotonic() < t_end:
+        executor.spin_once(timeout_sec=0.05)
+    ok = up()
+    t_end = time.monotonic() + settle
+    while time.monotonic() < t_end:
+        executor.spin_once(timeout_sec=0.05)
+    return ok
 
 
 class Recorder(Node):

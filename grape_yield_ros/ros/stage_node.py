@@ -26,13 +26,12 @@ from ..messages.conversions import rclpy_types, stamp_to_ns
 from ..messages.frame import T_FRAME, FrameDecoder
 from ..messages.join import FrameJoin
 from ..messages.results import TOPIC_FRAME, relative
-from .frame_node import final_log
+from .frame_node import RESULT_QOS, final_log
 from .params import NodeParams
 
 #: how many frames a stage input holds while the node is busy (keep last)
 INPUT_DEPTH = 2
 STAGE_QOS = QoSProfile(depth=INPUT_DEPTH, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
-RESULT_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
 
 
 def depth_stamp(frame_msg) -> int:
