@@ -40,7 +40,7 @@ setup(
         # Anchors for `grape-yield bench` (the alternatives a user would otherwise run).
         # open3d-cpu needs the system library libusb-1.0 (Debian: libusb-1.0-0) to import.
         "bench": ["open3d-cpu==0.20.0", "findpeaks==2.7.5"],
-        "test": ["pytest", "mcap-ros2-support", "websockets"],
+        "test": ["pytest", "mcap-ros2-support", "websockets", "hypothesis"],
     },
     zip_safe=True,
     maintainer="grape_yield_ros developers",

@@ -180,6 +180,27 @@ def scan_folder(folder: Path, utc_offset_hours: float = 0.0) -> tuple[list[Captu
     return caps, skipped
 
 
+def read_depth16(path, width: int, height: int):
+    """A raw little-endian DEPTH16 file -> (height, width) native uint16 samples.
+
+    Raises ConversionError (field ``depth16``) naming the file when its length is not
+    ``2 x width x height`` bytes or the size is not positive.
+    """
+    import numpy as np
+
+    from ..errors import ConversionError
+
+    w, h = int(width), int(height)
+    if w <= 0 or h <= 0:
+        raise ConversionError(f"{path}: DEPTH16 image size {w}x{h} must be positive", field="depth16",
+                              value=(w, h))
+    raw = Path(path).read_bytes()
+    if len(raw) != 2 * w * h:
+        raise ConversionError(f"{path}: {len(raw)} bytes, expected {2 * w * h} for a {w}x{h} "
+                              f"DEPTH16 image", field="depth16", value=len(raw))
+    return np.frombuffer(raw, dtype="<u2").reshape(h, w).astype(np.uint16)
+
+
 def import_folder(folder, output, calibration, *, depth_size=(640, 480), utc_offset_hours: float = 0.0,
                   min_spacing_ms: float = 100.0, overwrite: bool = False) -> dict:
     """Convert a capture folder to a note10 bag; returns counts. See the command help for formats."""
@@ -212,11 +233,7 @@ def import_folder(folder, output, calibration, *, depth_size=(640, 480), utc_off
               "stamps_from_mtime": 0}
     with InputBagWriter(output, "note10", cal, overwrite=overwrite) as bag:
         for c in caps:
-            raw = c.depth16.read_bytes()
-            if len(raw) != 2 * w * h:
-                raise ConversionError(f"{c.depth16}: {len(raw)} bytes, expected {2 * w * h} for a {w}x{h} "
-                                      f"DEPTH16 image", field="depth16", value=len(raw))
-            samples = np.frombuffer(raw, dtype="<u2").reshape(h, w).astype(np.uint16)
+            samples = read_depth16(c.depth16, w, h)
             jpeg = c.jpg.read_bytes()
             size = compressed_size(jpeg)
             if size is None:

@@ -37,7 +37,17 @@ def decode_compressed(data: bytes, reduction: int = 1, *, where: str = "image") 
     buf = np.frombuffer(data, dtype=np.uint8) if not isinstance(data, np.ndarray) else data.astype(np.uint8).ravel()
     if buf.size == 0:
         raise ConversionError(f"{where}: compressed image data is empty", field="data", value=0)
-    img = cv2.imdecode(buf, _REDUCED_FLAGS[reduction])
+    try:
+        img = cv2.imdecode(buf, _REDUCED_FLAGS[reduction])
+    except cv2.error:
+        # OpenCV's reduced decode of a PNG narrower or lower than ``reduction`` resizes it to 0 px and
+        # fails: decode it whole and shrink it here (ceil size, as for JPEG)
+        try:
+            img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        except cv2.error:
+            img = None
+        if img is not None:
+            img = reduce_image(img, reduction)
     if img is None:
         raise ConversionError(f"{where}: could not decode {buf.size} bytes as JPEG/PNG "
                               f"(magic {bytes(buf[:4]).hex()})", field="data", value=buf.size)

@@ -100,7 +100,7 @@ class CameraModel:
         try:
             return cls(int(d["width"]), int(d["height"]), np.asarray(d["K"], dtype=np.float64),
                        np.asarray(d.get("D", []) or np.zeros(5), dtype=np.float64), d.get("model", "plumb_bob"))
-        except (KeyError, TypeError, ValueError) as exc:
+        except (KeyError, TypeError, ValueError, OverflowError) as exc:  # Overflow: .inf size, huge int
             raise CalibrationError(f"{where}: malformed camera entry ({exc!r}): {d!r}") from exc
 
 
@@ -115,8 +115,11 @@ class Calibration:
     rms_px: float | None = None
 
     def __post_init__(self):
-        R = np.asarray(self.R, dtype=np.float64).reshape(3, 3)
-        T = np.asarray(self.T, dtype=np.float64).reshape(3)
+        R = np.asarray(self.R, dtype=np.float64)
+        T = np.asarray(self.T, dtype=np.float64)
+        if R.size != 9 or T.size != 3:
+            raise CalibrationError(f"R must be 3x3 and T 3 values, got R of shape {R.shape} and T of shape {T.shape}")
+        R, T = R.reshape(3, 3), T.reshape(3)
         if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
             raise CalibrationError(f"R is not a rotation matrix: {R.ravel().tolist()}")
         if not np.all(np.isfinite(T)):
@@ -142,11 +145,22 @@ class Calibration:
         for key in ("color", "depth", "R", "T"):
             if key not in d:
                 raise CalibrationError(f"{where}: missing key {key!r}")
-        rms = d.get("rms_px")
-        return cls(CameraModel.from_dict(d["color"], f"{where}.color"),
-                   CameraModel.from_dict(d["depth"], f"{where}.depth"),
-                   np.asarray(d["R"], dtype=np.float64), np.asarray(d["T"], dtype=np.float64),
-                   None if rms is None else float(rms))
+
+        def numbers(key, convert):
+            try:
+                return convert(d[key])
+            except (TypeError, ValueError, OverflowError) as exc:  # OverflowError: 1e400 written as an int
+                raise CalibrationError(f"{where}: {key} is not numeric ({exc}): {d[key]!r}") from exc
+
+        R = numbers("R", lambda v: np.asarray(v, dtype=np.float64))
+        T = numbers("T", lambda v: np.asarray(v, dtype=np.float64))
+        rms = numbers("rms_px", float) if d.get("rms_px") is not None else None
+        color, depth = CameraModel.from_dict(d["color"], f"{where}.color"), CameraModel.from_dict(d["depth"],
+                                                                                                f"{where}.depth")
+        try:
+            return cls(color, depth, R, T, rms)
+        except CalibrationError as exc:     # R, T of the wrong shape or not a rotation: name the file
+            raise CalibrationError(f"{where}: {exc}") from None
 
     def to_yaml(self, path) -> None:
         """Write the calibration YAML (contract section 6) atomically."""
@@ -163,12 +177,15 @@ class Calibration:
         import yaml
 
         try:
-            with open(path) as fh:
+            with open(path, "rb") as fh:  # bytes: PyYAML detects UTF-8/16 and reports bad text as a YAMLError
                 d = yaml.safe_load(fh)
         except OSError as exc:
             raise CalibrationError(f"cannot read calibration file {path}: {exc}") from exc
         except yaml.YAMLError as exc:
             raise CalibrationError(f"calibration file {path} is not valid YAML: {exc}") from exc
+        except (ValueError, RecursionError) as exc:  # PyYAML's constructors (a date 2021-13-45), nesting too deep
+            raise CalibrationError(f"calibration file {path} is not valid YAML ({type(exc).__name__}: "
+                                   f"{str(exc)[:200]})") from exc
         return cls.from_dict(d, where=str(path))
 
 

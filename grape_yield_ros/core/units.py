@@ -22,7 +22,8 @@ U16_INVALID = 0
 def depth_mm_u16_to_m(depth_mm: np.ndarray) -> np.ndarray:
     """uint16 millimetres (0 = invalid) -> float32 metres (NaN = invalid). Shape kept."""
     d = np.asarray(depth_mm)
-    out = d.astype(np.float32) * np.float32(1.0 / MM_PER_M)
+    out = d.astype(np.float32)
+    out *= np.float32(1.0 / MM_PER_M)  # in place: a 0-d array stays an array (``a * s`` is a scalar)
     out[d == U16_INVALID] = np.nan
     return out
 

@@ -312,6 +312,9 @@ def _encoding_table() -> dict[str, tuple[np.dtype, int]]:
 IMAGE_ENCODINGS: dict[str, tuple[np.dtype, int]] = _encoding_table()
 
 
+_UINT32_MAX = 2**32 - 1  # sizes and steps are uint32 fields
+
+
 def encoding_info(encoding: str) -> tuple[np.dtype, int]:
     """(element dtype, channels) of an Image encoding; ConversionError(field='encoding') if unknown."""
     try:
@@ -327,11 +330,14 @@ def image_to_numpy(msg, *, copy: bool = False) -> np.ndarray:
     dtype from the encoding in native byte order; ``step`` row padding is dropped
     and ``is_bigendian`` data is byte-swapped. Zero-copy (possibly read-only) when
     rows are unpadded and the byte order is native, unless ``copy``.
-    Raises ConversionError for an unknown ``encoding``, ``step < width x pixel size``
-    or ``len(data) != step x height``.
+    Raises ConversionError for an unknown ``encoding``, a size outside uint32,
+    ``step < width x pixel size`` or ``len(data) != step x height``.
     """
     dt, ch = encoding_info(msg.encoding)
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
+    for name, v in (("height", h), ("width", w), ("step", step)):
+        if not 0 <= v <= _UINT32_MAX:
+            raise ConversionError(f"Image {name} {v} is not a uint32", field=name, value=v)
     px = dt.itemsize * ch
     if step < w * px:
         raise ConversionError(f"Image step {step} < width {w} x pixel size {px} bytes ({msg.encoding})",
@@ -347,7 +353,7 @@ def image_to_numpy(msg, *, copy: bool = False) -> np.ndarray:
         arr = buf.view(src_dt).reshape(shape) if buf.size else np.zeros(shape, src_dt)
     else:
         rows = buf.reshape(h, step)[:, : w * px]
-        arr = np.ascontiguousarray(rows).view(src_dt).reshape(shape)
+        arr = np.array(rows, order="C").view(src_dt).reshape(shape)  # (ascontiguousarray keeps 1 row as a view)
         copy = False  # already a fresh array
     if src_dt != dt:
         return arr.astype(dt)  # byte swap: one copy to native order
@@ -403,6 +409,8 @@ def image_to_bgr(msg) -> np.ndarray:
         raise ConversionError(f"Image encoding {msg.encoding!r} is not a colour encoding "
                               f"(expected one of {sorted(conv)})", field="encoding", value=msg.encoding)
     code = conv[enc]
+    if img.size == 0:  # cv2.cvtColor refuses an empty image
+        return np.zeros((img.shape[0], img.shape[1], 3), np.uint8)
     return np.ascontiguousarray(img) if code is None else cv2.cvtColor(img, code)
 
 
@@ -467,7 +475,7 @@ def jpeg_size(data) -> tuple[int, int] | None:
 def png_size(data) -> tuple[int, int] | None:
     """(width, height) from a PNG's IHDR chunk, or None."""
     head = bytes(data[:24])
-    if head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+    if len(head) < 24 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":  # (short: cut in IHDR)
         return None
     return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
 
@@ -525,13 +533,20 @@ def camera_info_to_model(msg, where: str = "CameraInfo"):
     """sensor_msgs/CameraInfo -> :class:`~grape_yield_ros.core.types.CameraModel` (K, D, model, size).
 
     An empty ``distortion_model`` with empty ``d`` means no distortion (plumb_bob
-    zeros). Raises CalibrationError for a zero K, unknown model or a size of 0.
+    zeros). Raises CalibrationError for a zero K, a ``k`` that is not 9 numbers,
+    unknown model or a size of 0.
     """
     from ..core.types import CameraModel
     from ..errors import CalibrationError
 
-    K = np.asarray(msg.k, dtype=np.float64).reshape(3, 3)
-    D = np.asarray(msg.d, dtype=np.float64).reshape(-1)
+    try:
+        K = np.asarray(msg.k, dtype=np.float64).reshape(-1)
+        D = np.asarray(msg.d, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise CalibrationError(f"{where}: k or d is not an array of numbers ({exc})") from exc
+    if K.size != 9:
+        raise CalibrationError(f"{where}: k needs 9 values (3x3 row-major), got {K.size}")
+    K = K.reshape(3, 3)
     model = str(msg.distortion_model) or "plumb_bob"
     if model not in _N_COEFFS:
         raise CalibrationError(f"{where}: distortion_model {msg.distortion_model!r} not one of {sorted(_N_COEFFS)}")
@@ -766,7 +781,7 @@ def cloud_dtype(msg) -> np.dtype:
         offsets.append(int(f.offset))
     try:
         return np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": int(msg.point_step)})
-    except ValueError as exc:
+    except (ValueError, OverflowError) as exc:  # OverflowError: an offset or point_step beyond a C long
         raise ConversionError(f"PointCloud2 fields {names} at offsets {offsets} do not fit point_step "
                               f"{msg.point_step}: {exc}", field="point_step", value=int(msg.point_step)) from exc
 
@@ -781,6 +796,11 @@ def cloud_to_array(msg) -> np.ndarray:
     dt = cloud_dtype(msg)
     h, w = int(msg.height), int(msg.width)
     ps, rs = int(msg.point_step), int(msg.row_step)
+    for name, v in (("height", h), ("width", w), ("row_step", rs)):
+        if not 0 <= v <= _UINT32_MAX:
+            raise ConversionError(f"PointCloud2 {name} {v} is not a uint32", field=name, value=v)
+    if ps == 0 and h * w:
+        raise ConversionError(f"PointCloud2 point_step 0 with {h * w} points", field="point_step", value=ps)
     if rs < w * ps:
         raise ConversionError(f"PointCloud2 row_step {rs} < width {w} x point_step {ps}", field="row_step", value=rs)
     buf = u8_view(msg.data)
