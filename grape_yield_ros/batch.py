@@ -210,6 +210,8 @@ def season(out: Path, entries: list[dict], blocks_csv: dict | None = None, polyg
     (by name, file name or path), else the polygon holding most of its captures, else
     ``unassigned``. Totals per bag are its ``summary.json`` totals (each berry once); per block and
     for the season, their sums."""
+    from .bag.outputs import capture_features, feature_collection
+
     rows, features, bags = [], [], []
     no_fix = 0
     for e in entries:
@@ -236,13 +238,8 @@ def season(out: Path, entries: list[dict], blocks_csv: dict | None = None, polyg
             rows.append({"bag": e["name"], "block": block, "frame": f["frame"], "stamp_ns": f["stamp_ns"],
                          "latitude": "" if not gps else gps["latitude"], "longitude": "" if not gps else gps["longitude"],
                          "berry_count": f["berry_count"], "mass_g": f["mass_g"]})
-            if gps:
-                features.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": [
-                    gps["longitude"], gps["latitude"]] + ([gps["altitude"]] if gps.get("altitude") is not None else [])},
-                    "properties": {"bag": e["name"], "block": block, "frame": f["frame"], "stamp_ns": f["stamp_ns"],
-                                   "berry_count": f["berry_count"], "mass_g": f["mass_g"]}})
-            else:
-                no_fix += 1
+            no_fix += not gps
+        features += capture_features(frames, bag=e["name"], block=block)
         tot = (summary or {}).get("totals", {})
         bags.append({"bag": e["bag"], "name": e["name"], "block": block, "status": e["status"],
                      "error": e.get("error") or (summary or {}).get("error"), "frames": len(frames),
@@ -268,7 +265,7 @@ def season(out: Path, entries: list[dict], blocks_csv: dict | None = None, polyg
     w.writeheader()
     w.writerows(rows)
     _write_atomic(out / "season.csv", buf.getvalue())
-    _write_atomic(out / "season.geojson", json.dumps({"type": "FeatureCollection", "features": features}) + "\n")
+    _write_atomic(out / "season.geojson", feature_collection(features))
     _write_atomic(out / "season.json", json.dumps(doc, indent=2) + "\n")
     return doc
 

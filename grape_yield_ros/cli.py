@@ -17,6 +17,7 @@ from .errors import GrapeYieldError
 #: Subcommand modules under grape_yield_ros.commands, in help order.
 COMMANDS = (
     "simulate",
+    "calibrate",
     "import_note10",
     "process",
     "detect",
@@ -65,6 +66,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args._run(args) or 0)
     except GrapeYieldError as exc:
+        logging.getLogger("grape-yield").error("%s", exc)
+        return 2
+    except OSError as exc:    # an output directory that cannot be made or written, a full disk
         logging.getLogger("grape-yield").error("%s", exc)
         return 2
     except KeyboardInterrupt:

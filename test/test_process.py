@@ -154,3 +154,51 @@ def test_registration_cache_reuses_per_calibration_object():
     other = dataclasses.replace(calib)  # equal values, another object: no ambiguous array comparison
     assert cache.get(other, p) is not r
     assert cache.get(calib, RegistrationParams(reverse_search_px=3)) is not r
+
+
+def test_geojson_one_point_per_located_capture_and_none_invented(tmp_path):
+    """`process --geojson`: RFC 7946 Points (longitude first) for the captures with a fix; a fix
+    without a position (NaN, or NavSatFix STATUS_NO_FIX) and a capture with no fix give none, and
+    summary.json says how many."""
+    import dataclasses
+
+    import cv2
+
+    from grape_yield_ros.bag.writer import InputBagWriter
+    from synthbag import render_depth, small_calibration, sphere_grid
+
+    calib = small_calibration()
+    centres, r = sphere_grid()
+    depth = render_depth(centres, r, calib.depth)
+    img = np.full((calib.color.height, calib.color.width, 3), (40, 160, 120), np.uint8)
+    cv2.circle(img, (500, 380), 200, (60, 200, 170), -1)
+    bag = tmp_path / "gps.mcap"
+    with InputBagWriter(bag, "note10", calib) as w:
+        for i in range(4):
+            t = 1_700_000_000_000_000_000 + i * 500_000_000
+            w.write_depth(t, depth, confidence=np.where(np.isfinite(depth), 0.9, 0.0))
+            w.write_color(t + 2_000_000, img)
+            if i == 0:
+                w.write_fix(t, -36.9868, 174.8080, 23.5)
+            elif i == 1:
+                w.write_fix(t, float("nan"), float("nan"), 0.0)
+            elif i == 2:                       # STATUS_NO_FIX: the receiver says the numbers mean nothing
+                from grape_yield_ros.messages.conversions import make_navsatfix
+
+                msg = make_navsatfix(None, t, "note10_gps", -36.9, 174.8, 20.0)
+                msg = dataclasses.replace(msg, status=dataclasses.replace(msg.status, status=-1))
+                w.write("/note10/fix", "sensor_msgs/msg/NavSatFix", msg, t)
+            # frame 3: no fix at all
+    out = tmp_path / "out"
+    assert main(["process", str(bag), "-o", str(out), "--detector", "peaks", "--geojson", "--no-mcap"]) == 0
+    geo = json.loads((out / "captures.geojson").read_text())
+    assert geo["type"] == "FeatureCollection" and geo["captures_without_fix"] == 3
+    assert len(geo["features"]) == 1
+    f = geo["features"][0]
+    assert f["geometry"] == {"type": "Point", "coordinates": [174.8080, -36.9868, 23.5]}
+    assert f["properties"]["frame"] == 0 and f["properties"]["berry_count"] == 30
+    assert f["properties"]["stamp_ns"] == 1_700_000_000_000_000_000 and f["properties"]["mass_g"] > 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert [fr["gps"] is None for fr in summary["frames"]] == [False, True, True, True]
+    assert summary["gps"]["captures_with_fix"] == 1 and summary["gps"]["captures_without_fix"] == 3
+    assert summary["bags"][0]["fix_without_position"] == 2

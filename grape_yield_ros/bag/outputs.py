@@ -27,13 +27,36 @@ def _fmt(x: float, nd: int) -> str:
     return "" if not np.isfinite(x) else f"{x:.{nd}f}"
 
 
+def capture_features(frames: list[dict], **props) -> list[dict]:
+    """GeoJSON (RFC 7946) Point features, one per frame of ``summary.json`` that has a GPS position
+    (``gps``: longitude first, then latitude and the altitude), with its frame, stamp, berry count
+    and mass and ``props``. A frame without a position gives no feature: none is invented."""
+    out = []
+    for f in frames:
+        gps = f.get("gps")
+        if not gps:
+            continue
+        xyz = [gps["longitude"], gps["latitude"]] + ([gps["altitude"]] if gps.get("altitude") is not None else [])
+        out.append({"type": "Feature", "geometry": {"type": "Point", "coordinates": xyz},
+                    "properties": {**props, "frame": f["frame"], "stamp_ns": f["stamp_ns"],
+                                   "berry_count": f["berry_count"], "mass_g": f["mass_g"]}})
+    return out
+
+
+def feature_collection(features: list[dict], **members) -> str:
+    """A GeoJSON FeatureCollection document (``members``: foreign members such as a count of the
+    captures without a fix)."""
+    return json.dumps({"type": "FeatureCollection", **members, "features": features}) + "\n"
+
+
 class ResultWriter:
     """Streams per-frame results to ``out_dir``; call :meth:`close` (or use ``with``)."""
 
     def __init__(self, out_dir, *, config: dict, versions: dict | None = None, mcap: bool = True,
-                 views=None, prior_radius_m: float = 7e-3, density_g_per_ml: float = 1.08):
+                 views=None, prior_radius_m: float = 7e-3, density_g_per_ml: float = 1.08, geojson: bool = False):
         """``views``: :class:`..core.params.ViewsParams` (None: the totals are the frames' sum);
-        ``density_g_per_ml`` turns the distinct berries' volume into mass."""
+        ``density_g_per_ml`` turns the distinct berries' volume into mass; ``geojson``: also
+        ``captures.geojson``, a Point per capture with a GPS position."""
         self.out = Path(out_dir)
         self.out.mkdir(parents=True, exist_ok=True)
         self._csv_tmp = self.out / ".berries.csv.partial"
@@ -51,6 +74,7 @@ class ResultWriter:
             from .writer import OutputBagWriter
 
             self.bag = OutputBagWriter(self.out / "output.mcap", overwrite=True)
+        self.geojson = geojson
         self._closed = False
         self._totals: dict | None = None       # fixed by close()
 
@@ -108,23 +132,48 @@ class ResultWriter:
         return out
 
     def close(self, error: str | None = None, extra: dict | None = None) -> None:
-        """Finish every file and move it into place (also after an error)."""
+        """Finish every file and move it into place (also after an error). Where finishing fails
+        (a full disk), no temporary file is left behind and the error goes on to the caller."""
         if self._closed:
             return
         self._closed = True
         self.error = error
-        self._csv_fh.close()
-        os.replace(self._csv_tmp, self.out / "berries.csv")
+        summary_tmp, geo_tmp = self.out / ".summary.json.partial", self.out / ".captures.geojson.partial"
+        try:
+            self._csv_fh.close()
+            if self.bag is not None:
+                self.bag.close()
+            self._totals = self.totals()
+            located = sum(1 for f in self.frames if f.get("gps"))
+            summary = {"frames": self.frames, "totals": self._totals, "config": self.config,
+                       "versions": self.versions, **(extra or {}),
+                       "gps": {"captures_with_fix": located, "captures_without_fix": len(self.frames) - located,
+                               "note": "a capture without a GPS fix has gps null and no position: none is invented"}}
+            if error:
+                summary["error"] = error
+            summary_tmp.write_text(json.dumps(summary, indent=2) + "\n")
+            if self.geojson:
+                geo_tmp.write_text(feature_collection(capture_features(self.frames),
+                                                      captures_without_fix=len(self.frames) - located))
+                os.replace(geo_tmp, self.out / "captures.geojson")
+            os.replace(self._csv_tmp, self.out / "berries.csv")
+            os.replace(summary_tmp, self.out / "summary.json")
+        except BaseException:
+            self.abort()
+            raise
+
+    def abort(self) -> None:
+        """Remove every temporary file (the final names keep what they held)."""
+        self._closed = True
+        if not self._csv_fh.closed:
+            try:
+                self._csv_fh.close()
+            except OSError:
+                pass
         if self.bag is not None:
-            self.bag.close()
-        self._totals = self.totals()
-        summary = {"frames": self.frames, "totals": self._totals, "config": self.config,
-                   "versions": self.versions, **(extra or {})}
-        if error:
-            summary["error"] = error
-        tmp = self.out / ".summary.json.partial"
-        tmp.write_text(json.dumps(summary, indent=2) + "\n")
-        os.replace(tmp, self.out / "summary.json")
+            self.bag.abort()
+        for tmp in (self._csv_tmp, self.out / ".summary.json.partial", self.out / ".captures.geojson.partial"):
+            tmp.unlink(missing_ok=True)
 
     def __enter__(self):
         return self

@@ -73,8 +73,12 @@ class _Source:
         try:
             reader = Reader(self.path)
             reader.open()
+            for c in reader.connections:    # a damaged metadata.yaml: counts or names of the wrong type
+                self.topics[str(c.topic)] = str(c.msgtype)
+                self.counts[c.topic] = (self.counts.get(c.topic) or 0) + int(c.msgcount)
         except Exception as exc:  # ReaderError, OSError, struct/yaml errors from a damaged bag
             self._open_error = exc
+            self.topics, self.counts = {}, {}
             self._files = self._mcap_files()
             self.salvage = True
             if not quiet:
@@ -82,9 +86,6 @@ class _Source:
             self._scan_topics()
         else:
             self._reader = reader
-            for c in reader.connections:
-                self.topics[c.topic] = c.msgtype
-                self.counts[c.topic] = (self.counts.get(c.topic) or 0) + int(c.msgcount)
 
     def _mcap_files(self) -> list[Path]:
         if self.path.is_file():
@@ -271,6 +272,10 @@ class FrameReader:
         if len(color_topics) > 1:
             log.warning("%s has both %s; using %s", self.path, color_topics, color_topics[0])
         self._color_topic = color_topics[0] if color_topics else ""
+        if not self._color_topic and not self._src.salvage:
+            wanted = " or ".join(t for t in (self._prof.color_compressed, self._prof.color_raw) if t)
+            raise BagError(f"no colour topic ({wanted}): no frame can be paired; the bag holds "
+                           f"{sorted(self._src.topics)}", path=self.path)
         dn, cn = counts.get(self._prof.depth), counts.get(self._color_topic) if self._color_topic else 0
         self.expected_frames = None if (dn is None or cn is None) else min(dn, cn)
 
@@ -289,7 +294,12 @@ class FrameReader:
         try:
             for topic, msgtype, _, raw in src.messages([self._prof.color_info, self._prof.depth_info,
                                                          P.TF_STATIC_TOPIC]):
-                st.feed(topic, ts.deserialize_cdr(raw, msgtype))
+                try:
+                    msg = ts.deserialize_cdr(raw, msgtype)
+                except Exception as exc:   # a damaged schema name (KeyError) or message (SerdeError)
+                    raise BagError(f"message on {topic} cannot be decoded ({type(exc).__name__}: {exc})",
+                                   path=src.names()) from None
+                st.feed(topic, msg)
                 if st.complete():
                     break
         except BagError as exc:
@@ -367,3 +377,34 @@ def _typestore():
     from ..messages.typestore import get_typestore
 
     return get_typestore()
+
+
+def image_sizes(path) -> tuple[str, tuple[int, int], tuple[int, int]]:
+    """(profile, colour (width, height), depth (width, height)) from a bag's first colour and depth
+    images, for bags that carry no calibration yet (``calibrate``). BagError when either is missing."""
+    from ..messages.conversions import compressed_size
+
+    reader = FrameReader(path)
+    prof, color_topic = reader._prof, reader._color_topic
+    src = _Source(path, quiet=True)
+    ts = _typestore()
+    sizes: dict[str, tuple[int, int]] = {}
+    try:
+        for topic, msgtype, _, raw in src.messages([prof.depth, color_topic]):
+            if topic in sizes:
+                continue
+            msg = ts.deserialize_cdr(raw, msgtype)
+            if hasattr(msg, "format"):
+                size = compressed_size(msg.data)
+                if size is None:
+                    continue
+            else:
+                size = (int(msg.width), int(msg.height))
+            sizes[topic] = size
+            if len(sizes) == 2:
+                break
+    finally:
+        src.close()
+    if prof.depth not in sizes or color_topic not in sizes:
+        raise BagError(f"no readable {'depth' if prof.depth not in sizes else 'colour'} image", path=path)
+    return prof.name, sizes[color_topic], sizes[prof.depth]

@@ -25,6 +25,9 @@ def add_arguments(p):
                    help="OUT/overlays/frame_NNNNNN.png: each frame's berries drawn on its colour image")
     p.add_argument("--report", action="store_true",
                    help="OUT/report.html: one self-contained page (totals, sizes, counts, map, 3D spheres, overlays)")
+    p.add_argument("--geojson", action="store_true",
+                   help="OUT/captures.geojson: a GeoJSON Point per capture with a GPS fix (longitude, latitude), "
+                        "with its stamp, berry count and mass")
     p.add_argument("--no-mcap", action="store_true", help="do not write OUT/output.mcap")
     p.add_argument("--max-frames", type=int, default=0, metavar="N", help="stop after N frames (0: all)")
 
@@ -40,7 +43,7 @@ def run(args) -> int:
     from ..bag.reader import FrameReader
     from ..core.params import PipelineParams, load_params_file
     from ..core.pipeline import Pipeline
-    from ..errors import BagError
+    from ..errors import BagError, CalibrationError
     from ..messages.conversions import rosbags_types
     from ..messages.results import result_messages
     from .progress import Progress
@@ -77,7 +80,7 @@ def run(args) -> int:
         (out / "overlays").mkdir(parents=True, exist_ok=True)
     writer = ResultWriter(args.out, config=config, versions={"grape_yield_ros": __version__},
                           mcap=not args.no_mcap, views=params.views, prior_radius_m=params.berry.prior_radius_mm * 1e-3,
-                          density_g_per_ml=params.sections["yield"].berry_density_g_per_ml)
+                          density_g_per_ml=params.sections["yield"].berry_density_g_per_ml, geojson=args.geojson)
     progress = Progress(total, "frames", stream=sys.stderr)
     error = None
     index = 0
@@ -101,20 +104,22 @@ def run(args) -> int:
                     extra = {"bag": str(reader.path)}
                     if result.sizing is not None:
                         extra["sizing"] = result.sizing.to_dict()
-                    if "fix" in frame.extras:  # GPS tag of the capture (note10 /note10/fix)
-                        fix = frame.extras["fix"]
-                        extra["gps"] = {k: fix[k] for k in ("latitude", "longitude", "altitude")}
+                    fix = frame.extras.get("fix")     # GPS tag of the capture (note10 /note10/fix); null: none
+                    extra["gps"] = {k: fix[k] for k in ("latitude", "longitude", "altitude")} if fix else None
                     writer.add_frame(index, frame.stamp_ns, result.berries, result.figures, messages, extra)
                     if args.overlays:
                         _write_overlay(out / "overlays", frame, result, log)
                     progress.step(f"{result.figures.berry_count} berries")
                     index += 1
-            except BagError as exc:
+            except (BagError, CalibrationError) as exc:
                 error = str(exc)
                 log.error("%s (the %d frames before it are kept)", exc, index)
             bag_stats.append({"bag": str(reader.path), "profile": reader.profile, **dict(reader.stats)})
             if error or (args.max_frames and index >= args.max_frames):
                 break
+    except BaseException as exc:   # an interrupt, a full disk: summary.json says so, then it goes on up
+        error = error or f"stopped by {type(exc).__name__}: {exc}"
+        raise
     finally:
         progress.close()
         writer.close(error=error, extra={"bags": bag_stats, "frame_warnings": warned})

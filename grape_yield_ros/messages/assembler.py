@@ -22,6 +22,7 @@ from __future__ import annotations
 import bisect
 import collections
 import logging
+import math
 from typing import Any
 
 import numpy as np
@@ -309,8 +310,14 @@ class FrameAssembler:
             elif kind in ("fix", "imu"):
                 self.side_watermark[kind] = max(stamp, self.side_watermark.get(kind, stamp))
             if kind == "fix":
-                self.fixes.append((stamp, {"stamp_ns": stamp, "latitude": float(msg.latitude),
-                                           "longitude": float(msg.longitude), "altitude": float(msg.altitude)}))
+                lat, lon = float(msg.latitude), float(msg.longitude)
+                if msg.status.status < 0 or not (math.isfinite(lat) and math.isfinite(lon)
+                                                 and abs(lat) <= 90 and abs(lon) <= 180):
+                    self.stats["fix_without_position"] += 1    # NavSatFix STATUS_NO_FIX or no number: no position
+                    self.fixes.append((stamp, None))               # (nearest to a frame: the frame has none)
+                else:
+                    self.fixes.append((stamp, {"stamp_ns": stamp, "latitude": lat, "longitude": lon,
+                                               "altitude": float(msg.altitude)}))
             elif kind == "imu":
                 a, g = msg.linear_acceleration, msg.angular_velocity
                 self.imus.append((stamp, {"stamp_ns": stamp, "linear_acceleration": (a.x, a.y, a.z),
@@ -390,7 +397,7 @@ class FrameAssembler:
                                        f"{cal.color.width}x{cal.color.height}")
         for name, buf in (("fix", self.fixes), ("imu", self.imus)):
             best = min(buf, key=lambda e: abs(e[0] - ds), default=None)
-            if best is not None and abs(best[0] - ds) <= _SIDE_STREAM_TOL_NS:
+            if best is not None and best[1] is not None and abs(best[0] - ds) <= _SIDE_STREAM_TOL_NS:
                 extras[name] = best[1]
         index = st["frames"]
         st["frames"] += 1
