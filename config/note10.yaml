@@ -7,6 +7,7 @@
       pair_tolerance_ms: 20.0
       live_settle_ms: 30.0
       live_commit_ahead: true
+      live_reliable: false
     registration:
       apply_distortion: true
       reverse_search_px: 2

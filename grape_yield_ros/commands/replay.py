@@ -19,6 +19,9 @@ def add_arguments(p):
                    help="wait this long for the graph to subscribe before publishing (default 30)")
     p.add_argument("--settle", type=float, default=15.0, metavar="S",
                    help="with --record: stop waiting for answers after this long without any (default 15)")
+    p.add_argument("--discovery", type=float, default=2.0, metavar="S",
+                   help="with --record: once the graph is up, wait this long more for discovery between its own "
+                        "nodes before the first frame (default 2; more where the graph spans hosts)")
     p.add_argument("--no-clock", action="store_true", help="do not publish /clock")
     p.add_argument("--params-file", metavar="YAML",
                    help="the graph's params file, for the colour/depth pairing tolerance of --record's frame count")
@@ -53,7 +56,7 @@ def run(args) -> int:
             rec = Recorder(args.record)
             ex.add_node(rec)
         log.info("%s: profile %s, %d messages", args.bag, rep.profile.name, len(rep.msgs))
-        if not wait_for_graph(ex, rep, rec, args.wait, settle=2.0 if rec is not None else 0.3):
+        if not wait_for_graph(ex, rep, rec, args.wait, settle=args.discovery if rec is not None else 0.3):
             log.warning("the graph did not come up within %.0f s (no ingest node on %s%s): publishing anyway",
                         args.wait, rep.profile.depth, "" if rec is None else ", or no berry_model and yield")
         expected = rep.frame_stamps(load_params_file(args.params_file).ingest.pair_tolerance_ms if args.params_file

@@ -119,6 +119,10 @@ class IngestParams(StageParams):
     live_commit_ahead: bool = param(True, "live nodes: commit a colour/depth pair as soon as each stream's own "
                                           "frame period (half its shortest recent stamp interval) rules out a "
                                           "nearer partner, without waiting live_settle_ms")
+    live_reliable: bool = param(False, "live nodes: subscribe to the camera topics RELIABLE instead of the sensor-data "
+                                       "QoS (best effort, which matches every driver); best effort loses whole images "
+                                       "over UDP, where a camera publishes from another host or without shared memory, "
+                                       "but a reliable subscription hears only reliable publishers")
 
 
 @dataclass(frozen=True)

@@ -22,6 +22,8 @@ from .params import NodeParams
 
 TF_STATIC_QOS = QoSProfile(depth=100, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE,
                            durability=DurabilityPolicy.TRANSIENT_LOCAL)
+# ingest.live_reliable: every image of a reliable camera publisher, also over UDP (other hosts, no SHM)
+CAMERA_RELIABLE_QOS = QoSProfile(depth=5, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
 RESULT_QOS = QoSProfile(depth=10, history=HistoryPolicy.KEEP_LAST, reliability=ReliabilityPolicy.RELIABLE)
 
 
@@ -63,12 +65,13 @@ class FrameNode(Node):
                                         source=f"ros:{self.get_fully_qualified_name()}", calibration=calibration)
         topics = self.profile.topics()
         self._subs = []
+        camera_qos = CAMERA_RELIABLE_QOS if self.cfg.params.ingest.live_reliable else qos_profile_sensor_data
         for topic in self.assembler.topics:
             msgtype = topics.get(topic)
             if msgtype is None:
                 continue
             cls = self.types.cls(msgtype)
-            qos = TF_STATIC_QOS if topic == P.TF_STATIC_TOPIC else qos_profile_sensor_data
+            qos = TF_STATIC_QOS if topic == P.TF_STATIC_TOPIC else camera_qos
             self._subs.append(self.create_subscription(cls, topic, self._callback(topic), qos))
         self._last_msg_ns = 0
         # runs only while a pair waits (an idle 10 ms timer costs the executor a wake-up each time)
