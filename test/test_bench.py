@@ -114,3 +114,82 @@ def test_numpy_anchor_agrees_with_project():
         b = np.searchsorted(i2, common)
         np.testing.assert_allclose(p1[a], p2[b], atol=2e-5)
         assert np.mean(np.all(c1[a] == c2[b], axis=1)) > 0.999
+
+
+def test_time_calls_raw_and_spread():
+    slow = lambda: time.sleep(0.003)  # noqa: E731
+    raw = benchmarks.time_calls_raw([slow, lambda: None], repeats=4, warmup=0, block=1)
+    assert [len(ts) for ts in raw] == [4, 4]
+    assert min(raw[0]) >= 3.0 and max(raw[1]) < 1.0
+    s = benchmarks.spread([5.0, 1.0, 3.0])
+    assert (s["median"], s["min"], s["max"], s["n"]) == (3.0, 1.0, 5.0, 3)
+    assert s["min"] <= s["q1"] <= s["median"] <= s["q3"] <= s["max"] and s["iqr"] == s["q3"] - s["q1"]
+
+
+def test_bench_scaling_quick_curves_fits_and_plot(tmp_path):
+    """``bench --quick --only 'scaling*' --plot``: curve points over 50..500 berries and 640x480..4032x3024,
+    a line fit and a log-log exponent per series, and a PNG with something drawn on it."""
+    import cv2
+
+    from grape_yield_ros.benchmarks import scaling
+    from grape_yield_ros.cli import main
+
+    out, png = tmp_path / "s.json", tmp_path / "s.png"
+    assert main(["bench", "--quick", "--only", "scaling*", "--json", str(out), "--plot", str(png)]) == 0
+    figs = json.loads(out.read_text())
+    names = [f["name"] for f in figs]
+    assert len(names) == len(set(names)) and set(names) <= set(scaling.NAMES)
+    points = [f for f in figs if "@" in f["name"]]
+    for f in figs:
+        assert KEYS <= set(f) and f["anchor"] == "—" and f["ratio"] is None and "cores" in f["machine"]
+        assert isinstance(f["value"], float) and math.isfinite(f["value"])
+    for f in points:
+        check_figure(f)                      # positive, finite, contract keys
+        assert f["unit"] == "ms" and f["repeats"] >= 3
+        assert 0 < f["min_ms"] <= f["value"] <= f["max_ms"] and f["spread_ms"] >= 0
+    berries = {f["x"] for f in points if f["curve"] == "berries"}
+    assert min(berries) == 50 and max(berries) == 500 and len(berries) >= 2   # --quick: the ends
+    sizes = {f["size"] for f in points if f["curve"] == "pixels"}
+    assert {"640x480", "4032x3024"} <= sizes
+    assert {f["x_unit"] for f in points} == {"berries", "MP"}
+    series = {(f["curve"], f["series"]) for f in points}
+    assert {("berries", "sizing"), ("berries", "sizing_grown"), ("berries", "snapping"),
+            ("pixels", "decode"), ("pixels", "registration"), ("pixels", "sizing"), ("pixels", "frame")} <= series
+    for curve, stage in series:
+        assert scaling.slope_name(curve, stage) in names and scaling.exponent_name(curve, stage) in names
+    assert "scaling_berries_sizing_ms_per_berry" in names and "scaling_pixels_frame_ms_per_mp" in names
+    # more berries cost more: the colour sizing of 500 berries takes longer than that of 50
+    by = {f["name"]: f["value"] for f in figs}
+    assert by["scaling_berries_sizing_ms@500"] > by["scaling_berries_sizing_ms@50"]
+    img = cv2.imread(str(png))
+    assert img is not None and img.shape[0] >= 400 and img.shape[1] >= 800
+    assert len(np.unique(img.reshape(-1, 3), axis=0)) > 8              # curves in several colours, text
+    assert 0.01 < np.mean(np.any(img < 200, axis=2)) < 0.5               # drawn on, not filled
+
+
+def test_bench_plot_without_scaling_figures_fails(tmp_path):
+    from grape_yield_ros.benchmarks.plot import scaling_plot, write_scaling_plot
+
+    assert scaling_plot([figure("a_ms", 2.0, "ms", "—")]) is None
+    assert not write_scaling_plot(tmp_path / "none.png", []) and not (tmp_path / "none.png").exists()
+
+
+def test_scaling_bunch_is_n_touching_berries_in_view():
+    from scipy.spatial import cKDTree
+
+    from grape_yield_ros.benchmarks.scaling import SPACING_M, bunch
+    from grape_yield_ros.benchmarks.registration import make_calibration
+    from grape_yield_ros.core.registration import project
+
+    cam = make_calibration().depth
+    for n in (50, 500):
+        C, r = bunch(n)
+        assert C.shape == (n, 3) and r.shape == (n,)
+        d, _ = cKDTree(C).query(C, k=2)
+        assert abs(np.median(d[:, 1]) - SPACING_M) < 1e-3          # each touches its neighbours
+        assert 0.3 < C[:, 2].min() and C[:, 2].max() < 0.5
+        uv, ok = project(C, cam)
+        assert ok.all() and (uv >= 0).all() and (uv[:, 0] < cam.width).all() and (uv[:, 1] < cam.height).all()
+    small, big = bunch(50), bunch(500)
+    np.testing.assert_array_equal(small[0], big[0][:50])             # the middle of the larger bunch
+    np.testing.assert_array_equal(small[1], big[1][:50])

@@ -314,3 +314,7 @@ def test_soak_memory_stays_flat(dds_environ):
     assert len(r["rss"]) >= 40 and r["frames"] >= 150
     assert r["rss_growth_pct"] < 5.0, r["rss"]
     assert r["dropped"] <= 0.1 * r["frames"], r
+    from grape_yield_ros.benchmarks.graph import rss_curve
+
+    curve = rss_curve(r["rss"], points=10)
+    assert len(curve) == 10 and curve[0][0] < curve[-1][0] and all(mb > 100 for _, mb in curve)

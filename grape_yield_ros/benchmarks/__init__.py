@@ -14,7 +14,8 @@ anchor's package is not installed, ``anchor_value`` is ``None`` and ``ratio`` is
 ``"anchor not installed: <package>"``.
 
 Timings are medians over repeats after warm-up (:func:`time_calls`, ``time.perf_counter``),
-project and anchor taking turns in blocks so that both see the same machine load.
+project and anchor taking turns in blocks so that both see the same machine load
+(:func:`time_calls_raw` and :func:`spread`: the repeats themselves, for a median with its spread).
 Thread pools are capped at the cores this process may run on (:func:`limit_threads`), never
 raised above them.
 """
@@ -39,6 +40,7 @@ MODULES: tuple[str, ...] = (
     "sizing",
     "graph",
     "batch",
+    "scaling",
 )
 
 NOT_INSTALLED = "anchor not installed: "
@@ -88,16 +90,9 @@ def limit_threads(n: int | None = None) -> int:
     return n
 
 
-def time_calls(fns: list[Callable[[], Any]], repeats: int = 20, warmup: int = 3,
-               max_seconds: float | None = None, block: int = 5) -> list[float]:
-    """Median wall times (ms) of several callables over ``repeats`` timed calls each.
-
-    The callables take turns in blocks of ``block`` consecutive calls, so that project and
-    anchor see the same machine load while each block runs with warm caches and without
-    the previous callable's thread pool still spinning. ``warmup`` untimed calls of each
-    first; with ``max_seconds`` the turns stop early once that much time has been spent
-    (at least 3 timed calls of each are always made).
-    """
+def _timed(fns: list[Callable[[], Any]], repeats: int, warmup: int, max_seconds: float | None,
+           block: int) -> list[list[float]]:
+    """The timed calls of :func:`time_calls`: every call's wall time (s) per callable, in call order."""
     for fn in fns:
         for _ in range(max(0, warmup)):
             fn()
@@ -112,7 +107,38 @@ def time_calls(fns: list[Callable[[], Any]], repeats: int = 20, warmup: int = 3,
                 ts.append(time.perf_counter() - t0)
         if max_seconds is not None and len(times[0]) >= 3 and time.perf_counter() - t_start > max_seconds:
             break
-    return [1000.0 * statistics.median(ts) for ts in times]
+    return times
+
+
+def time_calls(fns: list[Callable[[], Any]], repeats: int = 20, warmup: int = 3,
+               max_seconds: float | None = None, block: int = 5) -> list[float]:
+    """Median wall times (ms) of several callables over ``repeats`` timed calls each.
+
+    The callables take turns in blocks of ``block`` consecutive calls, so that project and
+    anchor see the same machine load while each block runs with warm caches and without
+    the previous callable's thread pool still spinning. ``warmup`` untimed calls of each
+    first; with ``max_seconds`` the turns stop early once that much time has been spent
+    (at least 3 timed calls of each are always made).
+    """
+    return [1000.0 * statistics.median(ts) for ts in _timed(fns, repeats, warmup, max_seconds, block)]
+
+
+def time_calls_raw(fns: list[Callable[[], Any]], repeats: int = 20, warmup: int = 3,
+                   max_seconds: float | None = None, block: int = 5) -> list[list[float]]:
+    """As :func:`time_calls`, but every timed call's wall time (ms) per callable, in call order
+    (for medians with their spread: :func:`spread`)."""
+    return [[1000.0 * t for t in ts] for ts in _timed(fns, repeats, warmup, max_seconds, block)]
+
+
+def spread(times_ms: Iterable[float]) -> dict[str, float]:
+    """Median and spread of repeated timings (ms): ``median``, ``q1``, ``q3`` (quartiles, inclusive
+    method: within min..max even for 3 repeats), ``iqr`` (q3 - q1), ``min``, ``max``, ``n``."""
+    ts = sorted(float(t) for t in times_ms)
+    if not ts:
+        raise ValueError("spread of no timings")
+    q1, _, q3 = statistics.quantiles(ts, n=4, method="inclusive") if len(ts) > 1 else (ts[0],) * 3
+    return {"median": statistics.median(ts), "q1": q1, "q3": q3, "iqr": q3 - q1, "min": ts[0], "max": ts[-1],
+            "n": len(ts)}
 
 
 def time_call(fn: Callable[[], Any], repeats: int = 20, warmup: int = 3, max_seconds: float | None = None) -> float:

@@ -23,7 +23,7 @@ SAMPLE = Path(__file__).resolve().parents[2] / "bags" / "note10_lab.mcap"
 def figures(quick: bool) -> list[dict]:
     if not SAMPLE.is_file():
         return []
-    n = 3 if quick else 8
+    n = 2 if quick else 8
     workers = max(1, cores())
     args = ["--detector", "peaks", "--no-mcap"]
     with tempfile.TemporaryDirectory(prefix="grape-bench-batch-") as tmp:

@@ -161,6 +161,17 @@ def soak(seconds: float, log_to=None, domain: int | None = None) -> dict:
             "rss_growth_pct": _num(rss_growth(r["rss"])), "rss": r["rss"]}
 
 
+def rss_curve(rss, points: int = 60) -> list[list[float]]:
+    """The memory curve of a soak, [seconds, MB], thinned to at most ``points`` samples (first and
+    last kept)."""
+    import numpy as np
+
+    if not rss:
+        return []
+    idx = sorted(set(np.linspace(0, len(rss) - 1, min(points, len(rss))).round().astype(int)))
+    return [[round(rss[i][0], 1), round(rss[i][1] / 2**20, 1)] for i in idx]
+
+
 def soak_figures(seconds: float) -> list[dict]:
     """``bench --soak``: ``graph_soak_rss_growth_pct`` and ``graph_soak_p95_ms``."""
     r = soak(seconds)
@@ -168,8 +179,9 @@ def soak_figures(seconds: float) -> list[dict]:
     note = (f"full graph, a process per node, the note10 sample at {1 / PERIOD_S:.0f} Hz in a loop for "
             f"{seconds:.0f} s: {r['frames']} frames, {r['dropped']} without an answer")
     return [figure("graph_soak_rss_growth_pct", r["rss_growth_pct"], "%", "—", machine=m,
-                   rss_start_mb=r["rss_start_mb"], rss_end_mb=r["rss_end_mb"], note=note + "; resident memory of "
-                   "all the graph's processes, the last tenth of the samples against the tenth after warm-up"),
+                   rss_start_mb=r["rss_start_mb"], rss_end_mb=r["rss_end_mb"], rss_curve_mb=rss_curve(r["rss"]),
+                   note=note + "; resident memory of all the graph's processes, the last tenth of the samples "
+                   "against the tenth after warm-up; rss_curve_mb: [seconds, MB] at most 60 points"),
             figure("graph_soak_p95_ms", r.get("p95_ms", float("nan")), "ms", "—", machine=m, p50_ms=r.get("p50_ms"),
                    p99_ms=r.get("p99_ms"), dropped_frames=r["dropped"], frames=r["frames"], note=note)]
 
@@ -177,19 +189,21 @@ def soak_figures(seconds: float) -> list[dict]:
 def figures(quick: bool) -> list[dict]:
     if not SAMPLE.is_file():
         return []
-    passes = 2 if quick else 6
+    passes = 1 if quick else 6
     depth = run_graph("peaks", False, ["-p", "sizing.method:=prior"], passes, executor="single")
-    full = run_graph("fused", True, [], passes, warmup=2)
     m = machine()
     note = f"note10 sample re-timed to {1 / PERIOD_S:.0f} Hz, depth image published -> /grape/berries received"
 
     def med(x):
         return _num(statistics.median(x)) if x else None
-    return [
-        figure("graph_latency_p95_ms", _percentile(depth["latency_ms"], 95), "ms", "—", machine=m,
-               median_ms=med(depth["latency_ms"]), dropped_frames=depth["dropped"], frames=depth["frames"],
-               note="depth path (ingest, depth_peaks, snapping with detector peaks, berry_model with the prior "
-                    "radius, yield), one process, single-threaded executor; " + note),
+    figs = [figure("graph_latency_p95_ms", _percentile(depth["latency_ms"], 95), "ms", "—", machine=m,
+                   median_ms=med(depth["latency_ms"]), dropped_frames=depth["dropped"], frames=depth["frames"],
+                   note="depth path (ingest, depth_peaks, snapping with detector peaks, berry_model with the prior "
+                        "radius, yield), one process, single-threaded executor; " + note)]
+    if quick:    # the full path (seven processes) takes 15 s more: not in --quick
+        return figs
+    full = run_graph("fused", True, [], passes, warmup=2)
+    return figs + [
         figure("graph_full_latency_p95_ms", _percentile(full["latency_ms"], 95), "ms", "—", machine=m,
                median_ms=med(full["latency_ms"]), dropped_frames=full["dropped"], frames=full["frames"],
                note="full path (every node, detector fused, colour sizing, cloud), one process per node; " + note),

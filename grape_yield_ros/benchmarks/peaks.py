@@ -191,7 +191,7 @@ def figures(quick: bool) -> list[dict]:
     depth = make_distinct(smooth_depth(raw, PeakParams().smooth_px))
     P.warmup()
     pk = P.persistence_peaks(depth)
-    reps = 30 if quick else 200
+    reps = 15 if quick else 200
     t_proj = time_call(lambda: P.persistence_peaks(depth), repeats=reps, warmup=3)
     t_raw = time_call(lambda: P.persistence_peaks(raw), repeats=reps, warmup=3)
     n_raw = len(P.persistence_peaks(raw))
@@ -199,17 +199,17 @@ def figures(quick: bool) -> list[dict]:
     height_mm = -depth.astype(np.float64) * 1000.0
     figs = []
 
-    t0 = time.perf_counter()
-    hub = huber_persistence(height_mm)
-    t_hub = 1000.0 * (time.perf_counter() - t0)
-    assert_same_peaks(project, hub, "project vs pure-Python Huber")
-
     extra = {"peaks_found": len(pk), "map": "640x480 synthetic bunch over leaves (0.8 mm noise), 5x5 mean as in "
                                             "the pipeline, all valid, distinct depths",
-             "unsmoothed_map_ms": round(t_raw, 3), "unsmoothed_map_peaks": n_raw,
-             "identical_to": ["pure-Python Huber loop"],
-             "pure_python_huber_ms": round(t_hub, 1), "ratio_vs_pure_python": round(t_hub / t_proj, 1),
+             "unsmoothed_map_ms": round(t_raw, 3), "unsmoothed_map_peaks": n_raw, "identical_to": [],
              "repeats": reps}
+    if not quick:   # the pure-Python cross-check takes 4 s: not in --quick
+        t0 = time.perf_counter()
+        hub = huber_persistence(height_mm)
+        t_hub = 1000.0 * (time.perf_counter() - t0)
+        assert_same_peaks(project, hub, "project vs pure-Python Huber")
+        extra.update({"identical_to": ["pure-Python Huber loop"], "pure_python_huber_ms": round(t_hub, 1),
+                      "ratio_vs_pure_python": round(t_hub / t_proj, 1)})
     try:
         import findpeaks  # noqa: F401
     except ImportError:
@@ -271,7 +271,7 @@ def field_figure(quick: bool, bag: Path = FIELD_BAG, name: str = "depth_stage_fi
     frames = [f.replace(color=None, color_compressed=None) for f in reader]
     params = profile_defaults(reader.profile)
     det = DepthBerryDetector(params, None)
-    reps = 10 if quick else 40
+    reps = 5 if quick else 40
     per_frame, kept, stages = [], [], []
     for fr in frames:
         res = det.detect(fr)

@@ -55,6 +55,24 @@ def make_calibration(distorted: bool = False, color_size=FULL_SIZE):
     return Calibration(color, depth, R, np.array([0.0145, 0.0021, -0.0008]))
 
 
+def paint_spheres(depth: np.ndarray, rays: np.ndarray, cam, spheres) -> None:
+    """Ray-cast spheres ``[(centre (3,), radius)]`` into ``depth`` (H, W) in place, nearest surface
+    wins; ``rays`` (H, W, 3) with unit z, so the ray parameter is the depth."""
+    for c, r in spheres:
+        u0, v0 = cam.fx * c[0] / c[2] + cam.cx, cam.fy * c[1] / c[2] + cam.cy
+        rp = int(np.ceil(cam.fx * r / (c[2] - r))) + 2
+        ulo, uhi = max(int(u0) - rp, 0), min(int(u0) + rp + 1, cam.width)
+        vlo, vhi = max(int(v0) - rp, 0), min(int(v0) + rp + 1, cam.height)
+        if ulo >= uhi or vlo >= vhi:
+            continue
+        d = rays[vlo:vhi, ulo:uhi]
+        dd = (d * d).sum(-1)
+        b = d @ c
+        disc = b * b - dd * (c @ c - r * r)
+        t = np.where(disc > 0, (b - np.sqrt(np.maximum(disc, 0.0))) / dd, np.inf)
+        depth[vlo:vhi, ulo:uhi] = np.minimum(depth[vlo:vhi, ulo:uhi], t)
+
+
 def make_scene(calib, seed: int = 0) -> np.ndarray:
     """(480, 640) float32 depth in metres, NaN invalid: tilted background + 150 spheres + holes."""
     from ..core.registration import backproject
@@ -65,22 +83,9 @@ def make_scene(calib, seed: int = 0) -> np.ndarray:
     rays = backproject(uu.ravel(), vv.ravel(), 1.0, cam).reshape(cam.height, cam.width, 3)
     n = np.array([0.25, -0.1, 1.0])
     depth = 0.62 / (rays @ n)  # plane n . X = 0.62 (unit-z rays: t is the depth)
-    for _ in range(150):
-        c = np.array([rng.uniform(-0.12, 0.12), rng.uniform(-0.09, 0.09), rng.uniform(0.36, 0.5)])
-        r = rng.uniform(0.006, 0.010)
-        u0 = cam.fx * c[0] / c[2] + cam.cx
-        v0 = cam.fy * c[1] / c[2] + cam.cy
-        rp = int(np.ceil(cam.fx * r / (c[2] - r))) + 2
-        ulo, uhi = max(int(u0) - rp, 0), min(int(u0) + rp + 1, cam.width)
-        vlo, vhi = max(int(v0) - rp, 0), min(int(v0) + rp + 1, cam.height)
-        if ulo >= uhi or vlo >= vhi:
-            continue
-        d = rays[vlo:vhi, ulo:uhi]
-        b = d @ c
-        disc = b * b - (d * d).sum(-1) * (c @ c - r * r)
-        t = (b - np.sqrt(np.maximum(disc, 0))) / (d * d).sum(-1)
-        t = np.where(disc > 0, t, np.inf)
-        depth[vlo:vhi, ulo:uhi] = np.minimum(depth[vlo:vhi, ulo:uhi], t)
+    spheres = [(np.array([rng.uniform(-0.12, 0.12), rng.uniform(-0.09, 0.09), rng.uniform(0.36, 0.5)]),
+                rng.uniform(0.006, 0.010)) for _ in range(150)]
+    paint_spheres(depth, rays, cam, spheres)
     # missing returns: dark patches and a sparse speckle
     holes = rng.random((cam.height // 16, cam.width // 16)) < 0.06
     depth[np.kron(holes, np.ones((16, 16), bool))] = np.nan
@@ -215,7 +220,7 @@ def figures(quick: bool, only=None) -> list[dict]:
         return any(selected(n, only) for n in names)
 
     reps = 15 if quick else 60
-    budget = 3.0 if quick else 15.0  # seconds per timing at most
+    budget = 2.0 if quick else 15.0  # seconds per timing at most
     figs = []
 
     calib = make_calibration(distorted=False)

@@ -55,7 +55,7 @@ def figures(quick: bool) -> list[dict]:
     def paper():
         return size_berries(berries, paper_frame, hough)
 
-    ms, ams = time_calls([ours, paper], repeats=3 if quick else 10, warmup=1)
+    ms, ams = time_calls([ours, paper], repeats=3 if quick else 10, warmup=0 if quick else 1)  # both ran once above
     info = ours()[1]
     n_hough = int(np.sum(np.isfinite(paper()[0].radius_rgb_m)))
     w, h = frame.calibration.color.width, frame.calibration.color.height

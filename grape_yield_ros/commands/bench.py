@@ -7,6 +7,11 @@ HELP = "run the benchmarks: each figure beside its anchor measured in the same p
 def add_arguments(p):
     p.add_argument("--quick", action="store_true", help="fewer repeats: the whole suite in under a minute")
     p.add_argument("--json", metavar="OUT.json", help="also write the figures as a JSON list")
+    p.add_argument("--plot", metavar="OUT.png",
+                   help="also draw the scaling curves (the scaling_* figures: ms against the berries in a frame, "
+                        "and against the image's megapixels; log-log, one line per stage, min..max bars, the "
+                        "machine in the title) into this PNG, written atomically; only where given (--json "
+                        "writes no plot). Exit status 1 where --only leaves no scaling curve to draw")
     p.add_argument("--only", nargs="+", metavar="NAME", default=None,
                    help="only these figures (exact names or shell patterns such as 'registration*')")
     p.add_argument("--soak", nargs="?", type=float, const=3600.0, default=None, metavar="S",
@@ -40,4 +45,12 @@ def run(args) -> int:
     if args.only and not figs:
         print(f"no figure matched --only {' '.join(args.only)}", file=sys.stderr)
         return 1
+    if args.plot:
+        from ..benchmarks.plot import write_scaling_plot
+
+        if not write_scaling_plot(args.plot, figs):
+            print(f"--plot {args.plot}: no scaling curve point among the figures (run the scaling module: "
+                  f"--only 'scaling*')", file=sys.stderr)
+            return 1
+        print(f"plot: {args.plot}", file=sys.stderr)
     return 0
