@@ -64,7 +64,7 @@ def run(args) -> int:
     import yaml
 
     from ..core.calibrate import Board, calibrate
-    from ..errors import CalibrationError, ParameterError
+    from ..errors import ParameterError
 
     log = logging.getLogger("grape-yield.calibrate")
     cols, rows = _size(args.board, "board")
@@ -107,8 +107,6 @@ def run(args) -> int:
     cal = res.calibration
     log.info("wrote %s: fx colour %.1f, depth %.1f px; T = [%.2f, %.2f, %.2f] mm", out, cal.color.fx, cal.depth.fx,
              *(1000 * cal.T))
-    if not r["poses"]:
-        raise CalibrationError("no poses")
     return 0
 
 

@@ -3,8 +3,8 @@
 The paper photographs a printed checkerboard on acrylic from a range of angles: the black ink
 absorbs the ToF's infrared, so the board's black squares are voids in the depth and dark in the
 confidence or IR amplitude image, and that image can be calibrated like a photograph. Colour and
-depth are calibrated separately (OpenCV), then together (stereo, intrinsics fixed) for ``R``, ``T``
-with ``X_c = R X_d + T`` (contract section 6).
+depth are calibrated separately (OpenCV), then together for ``R``, ``T`` with ``X_c = R X_d + T``
+(contract section 6).
 
 Past the paper:
 
@@ -15,9 +15,12 @@ Past the paper:
   a depth view whose board pose disagrees with the colour one by more than 90 degrees is turned.
 * Views whose reprojection error stands far out of the others (a blurred or half-seen board) are
   dropped once and the rest calibrated again; each drop is reported.
-* A physical check: the board's distance that the calibration infers from the corners and the
-  board's size, against the distance the ToF measures on its white squares. A ratio far from 1
-  means a wrong ``square`` size (or a ToF range bias), and is reported.
+* The ToF sets the depth camera's focal length (:func:`_tof_scaled_depth`): a small board far away
+  hardly tells a focal length from its distance, the ToF measures the distance. Where the ToF and
+  the corners disagree by more than :data:`TOF_GUARD` (a wrong square size, a biased ToF) the
+  corners alone are kept, and it is reported.
+* The colour camera is fitted to the corners of the boards the depth camera placed
+  (:func:`_anchored_colour`): its intrinsics, distortion, R and T together.
 """
 
 from __future__ import annotations
