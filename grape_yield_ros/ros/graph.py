@@ -99,6 +99,11 @@ def run_in_process(names: list[str], args: list[str], executor: str = "single", 
         pass
     except GrapeYieldError:
         return 2
+    except Exception:
+        # SIGINT mid-spin: rclpy's handler shuts the context down while the executor builds its wait set
+        # (RCLError "the given context is not valid"), a normal stop; anything else goes on up
+        if rclpy.ok():
+            raise
     finally:
         quiet_teardown()
         for node in nodes:
