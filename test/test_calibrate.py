@@ -55,8 +55,8 @@ def test_note10_board_recovers_the_calibration(note10_board, tmp_path):
 
 def test_azure_board_focal_lengths_from_the_tof(tmp_path):
     """Azure Kinect: the board is small in its wide view at >= 0.55 m, where the corners alone miss
-    the depth focal length by about 1 % (12 poses); the ToF's distances bring it within 0.5 %.
-    R wants more poses than 12 (the README: 0.16 degrees from 32)."""
+    the depth focal length; the ToF's distances bring it within 0.5 %. R wants more poses than 12
+    (the README's table)."""
     bag = tmp_path / "azure_board.mcap"
     truth = _simulate(bag, "azure_kinect", "checkerboard", 12, 4)["frames"][0]["calibration"]
     cal, report = _calibrate(bag, tmp_path / "tof.yaml")

@@ -433,8 +433,7 @@ def k_empty_scene(tmp_path, capsys):
 
 @kind("depth")
 def k_ten_thousand_spurious_peaks(tmp_path, capsys):
-    """A depth map of white noise: over 10,000 local maxima (34,000 here). Bounded time, few or no berries
-    (none here, in 1.8 s)."""
+    """A depth map of white noise: over 10,000 local maxima. Bounded time, few or no berries."""
     import time
 
     rng = np.random.default_rng(3)

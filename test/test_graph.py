@@ -292,7 +292,7 @@ def test_every_node_killed_in_turn_restarts_and_resumes(dds_environ, dds_env):
                     rec.arrivals[topic].clear()
                 state["phase"] = "warm"
             elif time.monotonic() - state["t"] > 60 and state["phase"] == "restarted":
-                procs[name].kill()      # seen once in 7 runs (2026-12-18): its own log says why
+                procs[name].kill()      # its own log says why
                 raise AssertionError(f"{name} did not resume within 60 s; its log:\n"
                                      f"{procs[name].stdout.read()[-3000:]}")
 

@@ -200,7 +200,7 @@ def figures(quick: bool) -> list[dict]:
                    median_ms=med(depth["latency_ms"]), dropped_frames=depth["dropped"], frames=depth["frames"],
                    note="depth path (ingest, depth_peaks, snapping with detector peaks, berry_model with the prior "
                         "radius, yield), one process, single-threaded executor; " + note)]
-    if quick:    # the full path (seven processes) takes 15 s more: not in --quick
+    if quick:    # the full path (seven processes to start) is left out of --quick
         return figs
     full = run_graph("fused", True, [], passes, warmup=2)
     return figs + [

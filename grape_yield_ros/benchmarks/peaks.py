@@ -203,7 +203,7 @@ def figures(quick: bool) -> list[dict]:
                                             "the pipeline, all valid, distinct depths",
              "unsmoothed_map_ms": round(t_raw, 3), "unsmoothed_map_peaks": n_raw, "identical_to": [],
              "repeats": reps}
-    if not quick:   # the pure-Python cross-check takes 4 s: not in --quick
+    if not quick:   # the slow pure-Python cross-check is left out of --quick
         t0 = time.perf_counter()
         hub = huber_persistence(height_mm)
         t_hub = 1000.0 * (time.perf_counter() - t0)

@@ -32,7 +32,7 @@ its input size is the pyramid's, not the image's):
 * ``frame``: all of it on a fresh frame (decodes included): sizing, then the cloud.
 
 **Depth** (``scaling_depth_stage_ms@WxH``, 320x240, 480x360, 640x480, 960x720, 1280x960; not with
-``--quick``, which keeps this module to about 8 s on 2 cores): the depth stage (filter, peaks,
+``--quick``): the depth stage (filter, peaks,
 SDF, convexity, autoencoder, 3D) on the sample's depth and confidence resized (nearest), the
 depth intrinsics scaled. Its parameters are in pixels of a 640x480 map, so the berries it keeps
 change with the size (said in the note).
@@ -63,7 +63,7 @@ QUICK_BERRY_COUNTS = (50, 500)
 IMAGE_SIZES = ((640, 480), (1280, 960), (2016, 1512), (3024, 2268), (4032, 3024))
 QUICK_IMAGE_SIZES = ((640, 480), (4032, 3024))
 DEPTH_SIZES = ((320, 240), (480, 360), (640, 480), (960, 720), (1280, 960))
-QUICK_DEPTH_SIZES: tuple = ()   # --quick leaves the depth-stage curve out (a second's saving)
+QUICK_DEPTH_SIZES: tuple = ()   # --quick leaves the depth-stage curve out
 N_IMAGE_BERRIES = 150
 JPEG_QUALITY = 90
 

@@ -63,7 +63,7 @@ def run(args) -> int:
 
     import yaml
 
-    from ..core.calibrate import Board, calibrate
+    from ..core.calibrate import TOF_GUARD, Board, calibrate
     from ..errors import ParameterError
 
     log = logging.getLogger("grape-yield.calibrate")
@@ -89,7 +89,7 @@ def run(args) -> int:
     ratio = r["tof_over_board_distance"]
     if ratio is None:
         log.warning("no ToF check: too few readable white squares")
-    elif abs(ratio - 1) > 0.03:
+    elif abs(ratio - 1) > TOF_GUARD:
         log.warning("the ToF reads the board %.1f %% %s than its corners and --square-mm %.1f say: is the square "
                     "size right? (or the ToF has a range bias)", 100 * abs(ratio - 1),
                     "farther" if ratio > 1 else "nearer", args.square_mm)
@@ -111,30 +111,17 @@ def run(args) -> int:
 
 
 def _view(index, stamp_ns, color_full, reduced, scale, depth_m, confidence, ir, board, log):
-    """A View from one capture's images (``reduced``: the colour at 1/``scale`` for the search)."""
-    from ..core.calibrate import View, depth_board_image, find_corners, to_grey
+    from ..core.calibrate import make_view
 
-    v = View(index, int(stamp_ns), depth_m=depth_m)
-    v.color_uv = find_corners(to_grey(reduced), board, full=to_grey(color_full), scale=scale)
-    if v.color_uv is None:
-        v.reasons.append(f"board not found in the colour image (searched at {reduced.shape[1]}x{reduced.shape[0]})")
-    v.depth_uv = find_corners(depth_board_image(depth_m, confidence, ir), board)
-    if v.depth_uv is None:
-        v.reasons.append("board not found in the depth camera's " + ("IR" if ir is not None else "confidence"
-                                                                      if confidence is not None else "depth voids"))
+    v = make_view(index, stamp_ns, color_full, reduced, scale, depth_m, confidence, ir, board)
     for reason in v.reasons:
         log.info("capture %d (stamp %d): %s: refused", index, stamp_ns, reason)
     return v
 
 
-def _reduction(color_width: int, depth_width: int) -> int:
-    """The largest JPEG reduction that keeps the colour at least as wide as the depth (the paper's
-    640x480 search)."""
-    return max([r for r in (1, 2, 4, 8) if color_width / r >= depth_width] or [1])
-
-
 def _bag_views(path, board, max_frames, log):
     from ..bag.reader import FrameReader, image_sizes
+    from ..core.image import largest_reduction
     from ..core.types import Calibration, CameraModel
 
     profile, color_size, depth_size = image_sizes(path)
@@ -142,7 +129,7 @@ def _bag_views(path, board, max_frames, log):
     def nominal(w, h):   # only so the reader can assemble frames: calibrate needs none
         return CameraModel(w, h, [[w, 0, (w - 1) / 2], [0, w, (h - 1) / 2], [0, 0, 1]])
     reader = FrameReader(path, calibration=Calibration(nominal(*color_size), nominal(*depth_size)))
-    red = _reduction(color_size[0], depth_size[0])
+    red = largest_reduction(color_size[0], depth_size[0])   # the paper's search at the depth resolution
     views = []
     for f in reader:
         if max_frames and len(views) >= max_frames:
@@ -155,7 +142,7 @@ def _bag_views(path, board, max_frames, log):
 def _folder_views(folder, board, depth_size, max_frames, log):
     import numpy as np
 
-    from ..core.image import decode_compressed
+    from ..core.image import decode_compressed, largest_reduction
     from ..core.units import decode_depth16
     from ..errors import ConversionError
     from .import_note10 import read_depth16, scan_folder
@@ -180,7 +167,7 @@ def _folder_views(folder, board, depth_size, max_frames, log):
         elif size != color_size:
             log.warning("%s: colour image is %dx%d, the others %dx%d: skipped", c.jpg, *size, *color_size)
             continue
-        red = _reduction(size[0], depth_size[0])
+        red = largest_reduction(size[0], depth_size[0])
         reduced = decode_compressed(data, reduction=red, where=str(c.jpg)) if red > 1 else full
         views.append(_view(i, c.stamp_ns, full, reduced, red, depth_m, np.asarray(conf), None, board, log))
     if color_size is None:

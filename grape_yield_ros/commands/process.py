@@ -138,15 +138,15 @@ def run(args) -> int:
 def _write_overlay(folder, frame, result, log) -> None:
     """One frame's berries on its colour image (about 1000 px wide); a colour image that does not
     decode gives no overlay, and says so."""
+    from ..core.image import largest_reduction
     from ..errors import ConversionError
     from ..report import overlay, write_image_atomic
 
     if frame.color is None and frame.color_compressed is None:
         return
     w = frame.calibration.color.width
-    red = max([r for r in (1, 2, 4, 8) if w / r >= 1000] or [1])
     try:
-        img = frame.color_image(red)
+        img = frame.color_image(largest_reduction(w, 1000))
     except ConversionError as exc:
         log.warning("frame %d: no overlay (%s)", frame.index, exc)
         return

@@ -152,15 +152,35 @@ def tof_samples(depth_m: np.ndarray, uv: np.ndarray, board: Board) -> np.ndarray
     return np.array(out, float).reshape(-1, 3)
 
 
-def _calibrate_one(obj, uvs, size, model: str, K0=None):
-    # plumb_bob: k1, k2, p1, p2 (k3 fixed at 0: a board that covers the middle of the image cannot tell
-    # it from the focal length, and fitted it takes tens); rational_polynomial: all eight
-    flags = cv2.CALIB_RATIONAL_MODEL if model == "rational_polynomial" else cv2.CALIB_FIX_K3
-    if K0 is not None:
-        flags |= cv2.CALIB_USE_INTRINSIC_GUESS
-    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 200, 1e-10)
+_CRITERIA = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 200, 1e-10)
+
+
+def _model_flags(model: str) -> int:
+    """plumb_bob: k1, k2, p1, p2 (k3 fixed at 0: a board that covers the middle of the image cannot
+    tell it from the focal length, and fitted it takes tens); rational_polynomial: all eight."""
+    return cv2.CALIB_RATIONAL_MODEL if model == "rational_polynomial" else cv2.CALIB_FIX_K3
+
+
+def make_view(index: int, stamp_ns: int, color_full: np.ndarray, color_reduced: np.ndarray, scale: float,
+              depth_m: np.ndarray, confidence: np.ndarray | None, ir: np.ndarray | None, board: Board) -> View:
+    """One capture's View: the board searched in the colour image at 1/``scale`` (``color_reduced``)
+    and refined at full resolution, and in the ToF camera's picture; ``reasons`` say what was not
+    found."""
+    v = View(index, int(stamp_ns), depth_m=depth_m)
+    v.color_uv = find_corners(to_grey(color_reduced), board, full=to_grey(color_full), scale=scale)
+    if v.color_uv is None:
+        v.reasons.append(f"board not found in the colour image (searched at {color_reduced.shape[1]}x"
+                         f"{color_reduced.shape[0]})")
+    v.depth_uv = find_corners(depth_board_image(depth_m, confidence, ir), board)
+    if v.depth_uv is None:
+        seen = "IR" if ir is not None else "confidence" if confidence is not None else "depth voids"
+        v.reasons.append(f"board not found in the depth camera's {seen}")
+    return v
+
+
+def _calibrate_one(obj, uvs, size, model: str):
     rms, K, D, rv, tv = cv2.calibrateCamera([obj] * len(uvs), [u.astype(np.float32) for u in uvs], size,
-                                            None if K0 is None else K0.copy(), None, flags=flags, criteria=crit)
+                                            None, None, flags=_model_flags(model), criteria=_CRITERIA)
     errs = []
     for u, r, t in zip(uvs, rv, tv):
         p, _ = cv2.projectPoints(obj, r, t, K, D)
@@ -173,15 +193,13 @@ def _tof_scaled_depth(obj, uvs, size, model: str, K, D, rvecs, tvecs, pairs, boa
 
     From the corners alone, a board of a few centimetres at arm's length hardly tells a focal length
     from its distance: a 1 % longer focal length with the board 1 % farther away, and the lens
-    distortion bent to match, reprojects the corners as well (measured here: 0.1507 against 0.1508
-    px rms). The ToF measures that distance in metres. So the focal lengths are scaled by the ratio
+    distortion bent to match, reprojects the corners as well (the README has the figures). The ToF
+    measures that distance in metres. So the focal lengths are scaled by the ratio
     of the ToF's distance to the poses' (:func:`_tof_ratio`, a median over the white squares of every
     view, robust to flying pixels), the rest (principal point, distortion, poses) calibrated again
-    with them fixed, until the ratio is 1. Returns (rms, K, D, rvecs, tvecs, ratio before)."""
-    flags = (cv2.CALIB_RATIONAL_MODEL if model == "rational_polynomial" else cv2.CALIB_FIX_K3) \
-        | cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_FOCAL_LENGTH
-    crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 200, 1e-10)
-    first = ratio = _tof_ratio(pairs, rvecs, tvecs, board)
+    with them fixed, until the ratio is 1. Returns (rms or None if nothing changed, K, D, rvecs, tvecs)."""
+    flags = _model_flags(model) | cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_FIX_FOCAL_LENGTH
+    ratio = _tof_ratio(pairs, rvecs, tvecs, board)
     rms = None
     for _ in range(iterations):
         if ratio is None or abs(ratio - 1) < 1e-5:
@@ -190,9 +208,9 @@ def _tof_scaled_depth(obj, uvs, size, model: str, K, D, rvecs, tvecs, pairs, boa
         K[0, 0] *= ratio
         K[1, 1] *= ratio
         rms, K, D, rvecs, tvecs = cv2.calibrateCamera([obj] * len(uvs), [u.astype(np.float32) for u in uvs], size,
-                                                      K, D, flags=flags, criteria=crit)
+                                                      K, D, flags=flags, criteria=_CRITERIA)
         ratio = _tof_ratio(pairs, rvecs, tvecs, board)
-    return rms, K, np.ravel(D), rvecs, tvecs, first
+    return rms, K, np.ravel(D), rvecs, tvecs
 
 
 def _anchored_colour(Xd: list[np.ndarray], uvs: list[np.ndarray], Kc, Dc, R, T):
@@ -303,18 +321,17 @@ def calibrate(views: list[View], board: Board, color_size: tuple[int, int], dept
                 f"alone; check the square size")
         elif use_tof and ratio_corners is not None:
             fx0 = Kd[0, 0]
-            rms_t, Kd, Dd, rvd, tvd, _ = _tof_scaled_depth(obj, du, depth_size, depth_model, Kd, Dd, rvd, tvd, pairs,
-                                                            board)
+            rms_t, Kd, Dd, rvd, tvd = _tof_scaled_depth(obj, du, depth_size, depth_model, Kd, Dd, rvd, tvd, pairs,
+                                                         board)
             if rms_t is not None:
                 tof_used = True
                 rms_d = float(rms_t)
                 say(f"depth camera's focal length set by the ToF's distances to the board: fx {fx0:.2f} -> "
                     f"{Kd[0, 0]:.2f} px, reprojection rms {rms_d:.4f} px")
-        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 200, 1e-10)
         rational = cv2.CALIB_RATIONAL_MODEL if "rational_polynomial" in (color_model, depth_model) else 0
         rms_fixed, _, _, _, _, R, T, _, _ = cv2.stereoCalibrate(
             [obj] * len(pairs), [u.astype(np.float32) for u in du], [u.astype(np.float32) for u in cu],
-            Kd, Dd, Kc, Dc, depth_size, flags=cv2.CALIB_FIX_INTRINSIC | rational, criteria=crit)
+            Kd, Dd, Kc, Dc, depth_size, flags=cv2.CALIB_FIX_INTRINSIC | rational, criteria=_CRITERIA)
         Xd = [obj @ cv2.Rodrigues(rvd[k])[0].T + tvd[k].reshape(3) for k in range(len(pairs))]
         Kc, Dc, R, T, rms_s, err_s = _anchored_colour(Xd, cu, Kc, Dc, R, T.reshape(3))
         if attempt == 1:

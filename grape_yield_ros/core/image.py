@@ -69,6 +69,11 @@ def encode_png(img: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
+def largest_reduction(size: float, at_least: float) -> int:
+    """The largest of the decode reductions 1, 2, 4, 8 that keeps ``size / r >= at_least`` (1 if none)."""
+    return max([r for r in (1, 2, 4, 8) if size / r >= at_least] or [1])
+
+
 def reduce_image(img: np.ndarray, reduction: int) -> np.ndarray:
     """Shrink a colour image by an integer factor with area averaging (size ceil(W/r))."""
     if reduction == 1:

@@ -49,8 +49,9 @@ def cloud_reduction(frame: Frame, configured: int) -> int:
     1, 2, 4, 8 that keeps the colour image at least as wide as the depth image."""
     if configured:
         return configured
-    w_color, w_depth = frame.calibration.color.width, frame.depth_m.shape[1]
-    return max([r for r in (1, 2, 4, 8) if w_color / r >= w_depth] or [1])
+    from .image import largest_reduction
+
+    return largest_reduction(frame.calibration.color.width, frame.depth_m.shape[1])
 
 
 def frame_cloud(frame: Frame, depth_m: np.ndarray, reg: Registration, reduction: int = 0

@@ -48,6 +48,7 @@ import cv2
 import numpy as np
 
 from .berries import Berries
+from .image import largest_reduction
 from .params import SizingParams
 from .types import Calibration
 
@@ -113,7 +114,7 @@ def sizing_reduction(expected_px: np.ndarray, min_radius_px: float) -> int:
     if len(expected_px) == 0:
         return 1
     med = float(np.median(expected_px))
-    return max([r for r in (1, 2, 4, 8) if med / r >= min_radius_px] or [1])
+    return largest_reduction(med, min_radius_px)
 
 
 def _rays(grey: np.ndarray, uv: np.ndarray, r_px: np.ndarray, lo: float, hi: float, n_ang: int, n_rad: int):

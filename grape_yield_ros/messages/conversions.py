@@ -312,7 +312,11 @@ def _encoding_table() -> dict[str, tuple[np.dtype, int]]:
 IMAGE_ENCODINGS: dict[str, tuple[np.dtype, int]] = _encoding_table()
 
 
-_UINT32_MAX = 2**32 - 1  # sizes and steps are uint32 fields
+def _check_uint32(what: str, **fields: int) -> None:
+    """ConversionError naming the first of ``fields`` (sizes and steps: uint32 message fields) out of range."""
+    for name, v in fields.items():
+        if not 0 <= v <= 2**32 - 1:
+            raise ConversionError(f"{what} {name} {v} is not a uint32", field=name, value=v)
 
 
 def encoding_info(encoding: str) -> tuple[np.dtype, int]:
@@ -335,9 +339,7 @@ def image_to_numpy(msg, *, copy: bool = False) -> np.ndarray:
     """
     dt, ch = encoding_info(msg.encoding)
     h, w, step = int(msg.height), int(msg.width), int(msg.step)
-    for name, v in (("height", h), ("width", w), ("step", step)):
-        if not 0 <= v <= _UINT32_MAX:
-            raise ConversionError(f"Image {name} {v} is not a uint32", field=name, value=v)
+    _check_uint32("Image", height=h, width=w, step=step)
     px = dt.itemsize * ch
     if step < w * px:
         raise ConversionError(f"Image step {step} < width {w} x pixel size {px} bytes ({msg.encoding})",
@@ -796,9 +798,7 @@ def cloud_to_array(msg) -> np.ndarray:
     dt = cloud_dtype(msg)
     h, w = int(msg.height), int(msg.width)
     ps, rs = int(msg.point_step), int(msg.row_step)
-    for name, v in (("height", h), ("width", w), ("row_step", rs)):
-        if not 0 <= v <= _UINT32_MAX:
-            raise ConversionError(f"PointCloud2 {name} {v} is not a uint32", field=name, value=v)
+    _check_uint32("PointCloud2", height=h, width=w, row_step=rs)
     if ps == 0 and h * w:
         raise ConversionError(f"PointCloud2 point_step 0 with {h * w} points", field="point_step", value=ps)
     if rs < w * ps:

@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 
 from ..core.depth_berries import DepthBerryDetector
+from ..core.image import largest_reduction
 from ..core.params import PipelineParams
 from ..core.pipeline import RegistrationCache
 from ..core.registration import Registration
@@ -216,8 +217,7 @@ def camera_realism(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 def frame_image(frame: Frame, width: int) -> np.ndarray:
     """The frame's colour image at ``width`` wide (aspect kept), BGR uint8, INTER_AREA."""
     w = frame.calibration.color.width
-    red = max([r for r in (1, 2, 4, 8) if w / r >= width] or [1])
-    img = frame.color_image(red)
+    img = frame.color_image(largest_reduction(w, width))
     h = int(round(width * img.shape[0] / img.shape[1]))
     return cv2.resize(img, (width, h), interpolation=cv2.INTER_AREA) if img.shape[1] != width else img
 
