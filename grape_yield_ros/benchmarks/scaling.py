@@ -54,7 +54,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from . import figure, selected, spread, time_calls_raw
+from . import _num, figure, selected, spread, time_calls_raw
 
 SAMPLE = Path(__file__).resolve().parents[2] / "bags" / "note10_field.mcap"
 
@@ -273,7 +273,7 @@ def curve_figures(curve: str, stage: str, xs: list, pts: list[dict], note: str) 
         extra = {"size": label(x)} if isinstance(x, tuple) else {}
         figs.append(figure(point_name(curve, stage, x), p["median"], "ms", "—", curve=curve, series=stage,
                            x=v if isinstance(x, tuple) else int(x), x_unit=x_unit, **extra, repeats=p["n"],
-                           spread_ms=round(p["iqr"], 4), min_ms=round(p["min"], 4), max_ms=round(p["max"], 4),
+                           spread_ms=round(p["iqr"], 4), min_ms=_num(p["min"]), max_ms=_num(p["max"]),  # as the value
                            note=note))
     slope, intercept, exponent = fit(xv, [p["median"] for p in pts])
     span = f"{label(xs[0])}..{label(xs[-1])}"
