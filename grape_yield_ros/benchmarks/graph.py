@@ -109,12 +109,18 @@ def run_graph(detector: str, cloud: bool, extra_params: list[str], passes: int, 
         frames = sorted(s + k * rep.length_ns for s in rep.frame_stamps() for k in range(total))
         measured = frames[n_frames * warmup:]
         lat = [1e3 * (recv[s] - sent[s]) for s in measured if s in recv and s in sent]
+        gap = None
         if soak_s is not None:   # the last pass may have stopped part way
             measured = [s for s in measured if s in sent]
             lat = [1e3 * (recv[s] - sent[s]) for s in measured if s in recv]
+            # the longest wait for an answer while the measured frames went out: a stalled graph
+            # shows here however slow or fast the machine is
+            if measured:
+                marks = sorted([sent[measured[0]], sent[measured[-1]], *(recv[s] for s in measured if s in recv)])
+                gap = max(b - a for a, b in zip(marks, marks[1:]))
         return {"latency_ms": lat, "frames": len(measured), "answered": len(lat), "dropped": len(measured) - len(lat),
                 "warmup_ms": [1e3 * (recv[s] - sent[s]) for s in frames[:n_frames * warmup] if s in recv],
-                "rss": rss}
+                "rss": rss, "longest_gap_s": gap}
     finally:
         rclpy.try_shutdown(context=ctx)
         G.stop(procs)
@@ -158,7 +164,8 @@ def soak(seconds: float, log_to=None, domain: int | None = None) -> dict:
     return {"seconds": seconds, "frames": r["frames"], "dropped": r["dropped"], **pct,
             "rss_start_mb": _num(r["rss"][0][1] / 2**20) if r["rss"] else None,
             "rss_end_mb": _num(r["rss"][-1][1] / 2**20) if r["rss"] else None,
-            "rss_growth_pct": _num(rss_growth(r["rss"])), "rss": r["rss"]}
+            "rss_growth_pct": _num(rss_growth(r["rss"])), "rss": r["rss"],
+            "longest_gap_s": _num(r["longest_gap_s"]) if r["longest_gap_s"] is not None else None}
 
 
 def rss_curve(rss, points: int = 60) -> list[list[float]]:
@@ -183,7 +190,8 @@ def soak_figures(seconds: float) -> list[dict]:
                    note=note + "; resident memory of all the graph's processes, the last tenth of the samples "
                    "against the tenth after warm-up; rss_curve_mb: [seconds, MB] at most 60 points"),
             figure("graph_soak_p95_ms", r.get("p95_ms", float("nan")), "ms", "—", machine=m, p50_ms=r.get("p50_ms"),
-                   p99_ms=r.get("p99_ms"), dropped_frames=r["dropped"], frames=r["frames"], note=note)]
+                   p99_ms=r.get("p99_ms"), dropped_frames=r["dropped"], frames=r["frames"],
+                   longest_gap_s=r["longest_gap_s"], note=note)]
 
 
 def figures(quick: bool) -> list[dict]:
