@@ -589,8 +589,11 @@ def k_interrupted_run(tmp_path):
 
     bag = Path(__file__).resolve().parents[1] / "bags" / "note10_field.mcap"
     out = tmp_path / "out"
+    # Ctrl-C's default action in the child, whatever this process inherited: a shell that starts
+    # a job in the background (``make test &``) leaves SIGINT ignored, and Python keeps it so
     p = subprocess.Popen([sys.executable, "-m", "grape_yield_ros.cli", "process", str(bag), "-o", str(out)],
-                         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+                         stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+                         preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     log = []
     try:
         for line in p.stderr:
