@@ -101,17 +101,34 @@ def test_calibration_is_required_and_checked(tmp_path, capsys):
     assert not (tmp_path / "x.mcap").exists()  # atomic: nothing half-written
 
 
-def test_bad_depth16_size_names_the_file(tmp_path, caplog):
+def test_bad_captures_are_named_and_the_rest_goes_on(tmp_path, caplog):
+    # a short DEPTH16 file, a JPEG that does not decode, a .txt without a GPS line: each named in a
+    # warning; the readable captures are written (the one without GPS with no position)
     rng = np.random.default_rng(33)
     folder = tmp_path / "phone"
     folder.mkdir()
-    _capture(folder, "IMG_20210930_152419432", rng)
-    (folder / "IMG_20210930_152419432.depth16").write_bytes(b"\x00" * 1000)
+    stems = [f"IMG_20210930_15{24 + k}10000" for k in range(4)]     # a minute apart
+    _capture(folder, stems[0], rng, "GPS: -36.8485, 174.7633, 35.5\n")
+    _capture(folder, stems[1], rng, "Accelerometer = 0.12 9.79 -0.3\n")           # no GPS line
+    _capture(folder, stems[2], rng, "GPS: -36.8485, 174.7633, 35.5\n")
+    (folder / f"{stems[2]}.depth16").write_bytes(b"\x00" * 1000)                    # short
+    _, jpeg = _capture(folder, stems[3], rng, "GPS: -36.8485, 174.7633, 35.5\n")
+    (folder / f"{stems[3]}.jpg").write_bytes(jpeg[:2] + bytes(rng.integers(0, 256, len(jpeg) - 2, np.uint8)))
     calib = tmp_path / "calib.yaml"
     _calibration().to_yaml(calib)
-    assert main(["import-note10", str(folder), "-o", str(tmp_path / "x.mcap"), "--calibration", str(calib)]) == 2
-    assert "IMG_20210930_152419432.depth16" in caplog.text and "1000 bytes" in caplog.text
-    assert not (tmp_path / "x.mcap").exists()
+    out = tmp_path / "x.mcap"
+    assert main(["import-note10", str(folder), "-o", str(out), "--calibration", str(calib)]) == 0
+    log = caplog.text
+    assert f"{stems[2]}.depth16" in log and "1000 bytes" in log
+    assert f"{stems[3]}.jpg" in log
+    assert f"no GPS line in {folder / stems[1]}.txt" in log
+    frames = list(FrameReader(out))
+    assert len(frames) == 2 and [("fix" in f.extras) for f in frames] == [True, False]
+    # nothing readable at all: refused, and no bag is left
+    for s in stems[:2]:
+        (folder / f"{s}.depth16").write_bytes(b"\x00" * 10)
+    assert main(["import-note10", str(folder), "-o", str(tmp_path / "y.mcap"), "--calibration", str(calib)]) == 2
+    assert not (tmp_path / "y.mcap").exists()
 
 
 def test_parsers():

@@ -16,7 +16,10 @@ EPILOG = """\
 Input folder: one capture = <stem>.jpg (full-resolution colour, copied into the bag
 unchanged) + <stem>.depth16 (raw little-endian uint16 Android DEPTH16, --depth-size,
 default 640x480: depth mm in the 13 low bits, confidence code in the 3 high bits)
-+ optional <stem>.txt. Stems with only one of .jpg/.depth16 are skipped (counted).
++ optional <stem>.txt. Stems with only one of .jpg/.depth16 are skipped (counted). A
+capture whose .depth16 is not the size given or whose .jpg does not decode is left
+out with a warning naming the file, and so is the GPS of one whose .txt has no GPS
+line (a warning too: no position is invented); the rest go on.
 
 --calibration is required: the phone folder carries no intrinsics or extrinsics of
 its own, and the bag's CameraInfo and /tf_static are written from this YAML (the
@@ -208,6 +211,7 @@ def import_folder(folder, output, calibration, *, depth_size=(640, 480), utc_off
 
     from ..bag.writer import InputBagWriter
     from ..messages.conversions import compressed_size
+    from ..core.image import decode_compressed
     from ..core.types import Calibration
     from ..core.units import decode_depth16
     from ..errors import BagError, CalibrationError, ConversionError
@@ -229,18 +233,30 @@ def import_folder(folder, output, calibration, *, depth_size=(640, 480), utc_off
             log.warning("%s: stamp %d is within %.0f ms of %s's; moved to %d", c.stem, c.stamp_ns, min_spacing_ms,
                         prev.stem, prev.stamp_ns + spacing)
             c.stamp_ns = prev.stamp_ns + spacing
-    counts = {"captures": 0, "skipped": len(skipped), "fix": 0, "imu": 0, "stamps_from_name": 0,
-              "stamps_from_mtime": 0}
+    counts = {"captures": 0, "skipped": len(skipped), "unreadable": 0, "fix": 0, "imu": 0, "no_gps": 0,
+              "stamps_from_name": 0, "stamps_from_mtime": 0}
     with InputBagWriter(output, "note10", cal, overwrite=overwrite) as bag:
         for c in caps:
-            samples = read_depth16(c.depth16, w, h)
-            jpeg = c.jpg.read_bytes()
-            size = compressed_size(jpeg)
-            if size is None:
-                raise ConversionError(f"{c.jpg}: not a JPEG (no frame header found)", field="jpg", value=len(jpeg))
-            if size != (cal.color.width, cal.color.height):
-                raise CalibrationError(f"{c.jpg} is {size[0]}x{size[1]} but the calibration's colour camera is "
-                                       f"{cal.color.width}x{cal.color.height}")
+            # a capture whose files do not read is left out, named, and the rest goes on
+            try:
+                samples = read_depth16(c.depth16, w, h)
+                jpeg = c.jpg.read_bytes()
+                size = compressed_size(jpeg)
+                if size is None:
+                    raise ConversionError(f"{c.jpg}: not a JPEG (no frame header found)", field="jpg",
+                                          value=len(jpeg))
+                if size != (cal.color.width, cal.color.height):
+                    raise CalibrationError(f"{c.jpg} is {size[0]}x{size[1]} but the calibration's colour camera is "
+                                           f"{cal.color.width}x{cal.color.height}")
+                decode_compressed(jpeg, 8, where=str(c.jpg))     # the JPEG's data decodes (1/8 size: cheap)
+            except (ConversionError, CalibrationError, OSError) as exc:
+                log.warning("capture %s left out: %s", c.stem, exc)
+                counts["unreadable"] += 1
+                continue
+            if c.gps is None:
+                counts["no_gps"] += 1
+                log.warning("capture %s: no GPS position (%s); it gets none", c.stem,
+                            f"no GPS line in {c.txt}" if c.txt is not None else f"no {c.stem}.txt")
             _, confidence = decode_depth16(samples)
             bag.write_color(c.stamp_ns, jpeg=jpeg)
             bag.write_depth(c.stamp_ns, samples & np.uint16(0x1FFF), confidence=confidence)
@@ -252,6 +268,8 @@ def import_folder(folder, output, calibration, *, depth_size=(640, 480), utc_off
                 counts["imu"] += 1
             counts["captures"] += 1
             counts[f"stamps_from_{c.stamp_source}"] += 1
+        if not counts["captures"]:
+            raise BagError(f"none of the {len(caps)} capture(s) could be read (see the warnings above)", path=folder)
     return counts
 
 
@@ -265,7 +283,8 @@ def run(args) -> int:
     counts = import_folder(args.dir, args.output, args.calibration, depth_size=(w, h),
                            utc_offset_hours=args.utc_offset_hours, min_spacing_ms=args.min_spacing_ms,
                            overwrite=args.overwrite)
-    print(f"{args.output}: {counts['captures']} capture(s) written ({counts['skipped']} incomplete skipped; "
-          f"{counts['fix']} GPS fix(es), {counts['imu']} IMU sample(s); stamps: {counts['stamps_from_name']} from "
+    print(f"{args.output}: {counts['captures']} capture(s) written ({counts['skipped']} incomplete skipped, "
+          f"{counts['unreadable']} unreadable left out; {counts['fix']} GPS fix(es), {counts['no_gps']} without, "
+          f"{counts['imu']} IMU sample(s); stamps: {counts['stamps_from_name']} from "
           f"file names, {counts['stamps_from_mtime']} from file times)")
     return 0
