@@ -76,6 +76,10 @@ def test_boxes_in_a_row_along_a_cane_are_no_bunch():
     row = np.array([[0.01 * i, 0.0005 * (i % 2), 0.6] for i in range(12)])           # one axis
     patch = np.array([[0.012 * i, 0.012 * j, 0.6 + 0.002 * i] for i in range(4) for j in range(4)])
     assert not in_a_patch(row, np.arange(12), 3 * R, 3, 0.15).any()
+    # the same row with its snapped depths a few mm apart (spatially correlated depth noise moves
+    # them along the line of sight): still one axis across it
+    jitter = row + np.column_stack([np.zeros((12, 2)), np.random.default_rng(1).normal(0, 0.004, 12)])
+    assert not in_a_patch(jitter, np.arange(12), 3 * R, 3, 0.15).any()
     inner = in_a_patch(patch, np.arange(16), 3 * R, 3, 0.15)
     assert inner.sum() >= 12
     yolo = _b(np.vstack([row + [1, 0, 0], patch]), "yolo")

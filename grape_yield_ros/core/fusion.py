@@ -191,6 +191,10 @@ def in_a_patch(centres: np.ndarray, which: np.ndarray, radius: float, min_neighb
         if len(nb) < min_neighbours:
             continue
         off = centres[nb] - centres[nb].mean(axis=0)
+        # across the line of sight only: a snapped centre's depth carries the depth noise (spatially
+        # correlated noise moves neighbours along the ray by millimetres), its image position does not
+        ray = centres[i] / max(float(np.linalg.norm(centres[i])), 1e-9)
+        off = off - np.outer(off @ ray, ray)
         sv = np.linalg.svd(off, compute_uv=False)
         out[k] = sv[1] >= min_spread * sv[0]
     return out
