@@ -13,6 +13,9 @@
       reverse_search_px: 2
       cloud_color_reduction: 0
       occlusion_tolerance_m: 0.005
+      driver_check_tolerance_m: 0.01
+      driver_check_tolerance_rel: 0.02
+      driver_check_max_in_front: 0.02
     depth_filter:
       confidence_threshold: 0.5
       max_depth_m: 0.0

@@ -1,6 +1,7 @@
 """The depth stage over every simulator sensor variant x profile (``grape-yield robustness``).
 
-For each sensor variant (:data:`.sim.sensor.VARIANTS`) and profile, bags are simulated on
+For each sensor variant (:data:`.sim.sensor.VARIANTS`) and profile (:data:`SENSORS`: the
+Azure Kinect once per depth mode), bags are simulated on
 the report seeds (never tuned on: :data:`REPORT_FIELD_SEEDS`, :data:`REPORT_VINE_SEEDS`),
 each frame goes through the same depth stage as ``process --detector peaks``, and the
 berries are scored against the truth as ``evaluate`` scores them (:func:`.evaluate.match_frame`).
@@ -35,6 +36,9 @@ REPORT_VINE_SEEDS = (411,)
 RANGE_BINS_M = (0.0, 0.20, 0.25, 0.30, 0.35, 0.45, 0.55, 0.65, 0.80)
 VISIBLE_BINS = (0.3, 0.5, 0.7, 0.9, 1.01)
 RADIUS_PX_BINS = (0.0, 6.0, 8.0, 10.0, 14.0, 20.0, 100.0)
+#: the matrix's sensor columns: a profile, or the Azure Kinect in one of its depth modes
+SENSORS = {"note10": ("note10", "NFOV_UNBINNED"), "azure_kinect": ("azure_kinect", "NFOV_UNBINNED"),
+           "azure_kinect_wfov": ("azure_kinect", "WFOV_2X2BINNED")}
 BARS = {"precision": 0.95, "recall": 0.85, "r2_fit_tp_vs_counted": 0.90, "max_vine_fp_per_frame": 1}
 
 
@@ -60,8 +64,9 @@ def bag_for(job: Job, cache_dir: Path) -> tuple[Path, Path]:
     truth = cache_dir / f"{job.stem}.truth.json"
     if not (bag.is_file() and truth.is_file()):
         random = job.variant == "random"
-        simulate(job.profile, job.scene, job.frames, job.seed, bag, sensor_variant="default" if random else job.variant,
-                 randomize_sensor=random, shade_color=False, truth_path=str(truth))
+        profile, depth_mode = SENSORS[job.profile]
+        simulate(profile, job.scene, job.frames, job.seed, bag, sensor_variant="default" if random else job.variant,
+                 randomize_sensor=random, shade_color=False, truth_path=str(truth), depth_mode=depth_mode)
     return bag, truth
 
 

@@ -389,3 +389,48 @@ def test_azure_rover_moves_to_a_new_stretch_of_vine_every_few_frames():
     one = _SceneSource("azure_kinect", "field", 5, cal, p.replace(azure_frames_per_scene=1))
     a, b = (np.array([x.centre for x in one.scene(i, np.random.default_rng([5, 2, i]))[0].berries]) for i in (0, 1))
     assert a.shape != b.shape or np.median(np.linalg.norm(a - b, axis=1)) > 0.02
+
+
+def test_azure_wfov_binned_is_the_nfov_lens_on_the_whole_sensor_halved():
+    # one lens, two windows of its sensor: a point seen by both lands where the crop offset and
+    # the 2x2 binning put it, and the distortion coefficients are the NFOV camera's
+    import cv2
+
+    from grape_yield_ros.sim.config import NFOV_OFFSET_PX
+
+    nfov = make_calibration("azure_kinect", np.random.default_rng([8, 1]))
+    wfov = make_calibration("azure_kinect", np.random.default_rng([8, 1]), "WFOV_2X2BINNED")
+    assert (wfov.depth.width, wfov.depth.height) == (512, 512)
+    assert np.array_equal(wfov.depth.D, nfov.depth.D) and np.array_equal(wfov.R, nfov.R)
+    assert np.array_equal(wfov.color.K, nfov.color.K) and np.array_equal(wfov.T, nfov.T)
+    P = np.random.default_rng(0).uniform([-0.3, -0.3, 0.5], [0.3, 0.3, 1.0], (50, 3))
+    uv_n = cv2.projectPoints(P, np.zeros(3), np.zeros(3), nfov.depth.K, nfov.depth.D)[0].reshape(-1, 2)
+    uv_w = cv2.projectPoints(P, np.zeros(3), np.zeros(3), wfov.depth.K, wfov.depth.D)[0].reshape(-1, 2)
+    assert np.allclose((uv_n + np.array(NFOV_OFFSET_PX) + 0.5) / 2 - 0.5, uv_w, atol=1e-6)
+
+
+def test_azure_wfov_bag_sees_a_circle_from_a_quarter_metre(tmp_path):
+    # WFOV binned: 512x512, nothing in the corners beyond the 120 deg circle, returns from 0.25 m,
+    # and the rover's bunch about twice as near as in NFOV (berries of about the same size in px)
+    from grape_yield_ros.bag.reader import FrameReader
+    from grape_yield_ros.errors import ParameterError
+    from grape_yield_ros.sim.generate import simulate
+
+    out = {}
+    for mode in ("NFOV_UNBINNED", "WFOV_2X2BINNED"):
+        t = simulate("azure_kinect", "field", 1, 12, tmp_path / f"{mode}.mcap", shade_color=False, depth_mode=mode)
+        (fr,) = list(FrameReader(tmp_path / f"{mode}.mcap"))
+        oi = [b for b in t["frames"][0]["berries"] if b["of_interest"]]
+        fx = fr.calibration.depth.fx
+        out[mode] = (fr.depth_m, np.median([b["centre_m"][2] for b in oi]),
+                     np.median([b["radius_mm"] * 1e-3 * fx / b["centre_m"][2] for b in oi]), t)
+    d, z, r_px, t = out["WFOV_2X2BINNED"]
+    assert t["depth_mode"] == "WFOV_2X2BINNED" and d.shape == (512, 512)
+    corners = np.concatenate([d[:40, :40].ravel(), d[:40, -40:].ravel(), d[-40:, :40].ravel(), d[-40:, -40:].ravel()])
+    assert not np.isfinite(corners).any()
+    assert np.isfinite(d[256 - 50:256 + 50, 256 - 50:256 + 50]).mean() > 0.5
+    d_n, z_n, r_px_n, _ = out["NFOV_UNBINNED"]
+    assert 0.25 < z < 0.45 < z_n
+    assert 0.6 < r_px / r_px_n < 1.6
+    with pytest.raises(ParameterError, match="depth_mode"):
+        simulate("note10", "field", 1, 1, tmp_path / "x.mcap", depth_mode="WFOV_2X2BINNED")

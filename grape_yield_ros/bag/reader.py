@@ -319,10 +319,12 @@ class FrameReader:
         return self._frames()
 
     def _frames(self):
+        registered = bool(self._prof.depth_to_rgb) and self._prof.depth_to_rgb in self._src.topics
         asm = FrameAssembler(self._prof, self.params, calibration=self._given_calibration or self._calibration,
-                             where=str(self.path), color_topic=self._color_topic or None, source=str(self.path))
+                             where=str(self.path), color_topic=self._color_topic or None, source=str(self.path),
+                             driver_registered=registered)
         asm.expect_aux = {k: bool(t) and (t in self._src.topics or self._src.salvage)
-                          for k, t in (("confidence", self._prof.confidence), ("ir", self._prof.ir))}
+                          for k, t in asm.aux_topics.items()}
         asm.expect_side = {k: bool(t) and t in self._src.topics for k, t in (("fix", self._prof.fix),
                                                                              ("imu", self._prof.imu))}
         self.stats = asm.stats

@@ -476,6 +476,35 @@ class InputBagWriter(_BagWriterBase):
             self.write(prof.ir, P.IMAGE, numpy_to_image(None, a, "mono16", stamp_ns=stamp_ns,
                                                         frame_id=prof.depth_frame), stamp_ns)
 
+    def write_registered(self, stamp_ns: int, depth_in_color_m: np.ndarray,
+                         color_in_depth_bgr: np.ndarray | None = None) -> None:
+        """The driver's own registration (azure): the depth seen from the colour camera on
+        ``/depth_to_rgb/image_raw`` (the colour camera's size, the depth encoding, frame
+        ``rgb_camera_link``) and, given one, the colour seen from the depth camera on
+        ``/rgb_to_depth/image_raw`` (bgra8, the depth camera's size); each with its CameraInfo
+        (``.../camera_info``: the camera whose geometry it has), at ``stamp_ns``."""
+        from ..core import units
+        from ..messages.conversions import bgr_to_image, numpy_to_image
+
+        prof, cal = self.profile, self.calibration
+        if not prof.depth_to_rgb:
+            raise ParameterError("depth_in_color_m", "array", f"none: profile {prof.name} has no driver registration")
+        d = np.asarray(depth_in_color_m)
+        self._check_shape("depth_in_color_m", d, cal.color)
+        self._start(stamp_ns)
+        base = prof.depth_to_rgb.rsplit("/", 1)[0]
+        self._info(base + "/camera_info", cal.color, prof.color_frame, stamp_ns)
+        if self.depth_encoding == "16UC1":
+            img = numpy_to_image(None, units.depth_m_to_mm_u16(d), "16UC1", stamp_ns=stamp_ns, frame_id=prof.color_frame)
+        else:
+            img = numpy_to_image(None, np.asarray(d, np.float32), "32FC1", stamp_ns=stamp_ns, frame_id=prof.color_frame)
+        self.write(prof.depth_to_rgb, P.IMAGE, img, stamp_ns)
+        if color_in_depth_bgr is not None:
+            self._check_shape("color_in_depth_bgr", color_in_depth_bgr, cal.depth)
+            self._info(prof.rgb_to_depth.rsplit("/", 1)[0] + "/camera_info", cal.depth, prof.depth_frame, stamp_ns)
+            self.write(prof.rgb_to_depth, P.IMAGE, bgr_to_image(None, color_in_depth_bgr, "bgra8", stamp_ns=stamp_ns,
+                                                                frame_id=prof.depth_frame), stamp_ns)
+
     def write_fix(self, stamp_ns: int, latitude: float, longitude: float, altitude: float) -> None:
         """GPS fix (note10 ``/note10/fix``), degrees and metres."""
         from ..messages.conversions import make_navsatfix

@@ -87,6 +87,7 @@ def run(args) -> int:
     t_start = time.perf_counter()
     bag_stats = []
     warned = 0
+    checks = []     # the calibration against the driver's depth_to_rgb, per frame that has one
     try:
         for reader in readers:
             log.info("%s: profile %s, %s frames expected", reader.path, reader.profile,
@@ -104,6 +105,10 @@ def run(args) -> int:
                     extra = {"bag": str(reader.path)}
                     if result.sizing is not None:
                         extra["sizing"] = result.sizing.to_dict()
+                    check = pipeline.driver_check(frame)
+                    if check is not None:
+                        extra["driver_registration"] = check
+                        checks.append(check)
                     fix = frame.extras.get("fix")     # GPS tag of the capture (note10 /note10/fix); null: none
                     extra["gps"] = {k: fix[k] for k in ("latitude", "longitude", "altitude")} if fix else None
                     writer.add_frame(index, frame.stamp_ns, result.berries, result.figures, messages, extra)
@@ -122,7 +127,10 @@ def run(args) -> int:
         raise
     finally:
         progress.close()
-        writer.close(error=error, extra={"bags": bag_stats, "frame_warnings": warned})
+        extra = {"bags": bag_stats, "frame_warnings": warned}
+        if checks:
+            extra["driver_registration"] = _driver_summary(checks, log)
+        writer.close(error=error, extra=extra)
     if args.report:
         from ..report import write_report
 
@@ -133,6 +141,24 @@ def run(args) -> int:
           f"view group(s) ({tot['mean_berries_per_frame']} per frame), mean radius {tot['mean_radius_mm']} mm, "
           f"volume {tot['volume_ml']} ml, mass {tot['mass_g']} g in {dt:.1f} s -> {args.out}")
     return 1 if error else 0
+
+
+def _driver_summary(checks: list[dict], log) -> dict:
+    """summary.json's ``driver_registration``: how the calibration in use compares with the
+    driver's own registration over the frames that carried one; a warning where it disagrees."""
+    import statistics
+
+    shares = [c["in_front_share"] for c in checks if c["in_front_share"] is not None]
+    bad = sum(1 for c in checks if c["agrees"] is False)
+    out = {"frames": len(checks), "frames_disagreeing": bad,
+           "in_front_share_median": round(statistics.median(shares), 4) if shares else None,
+           "calibration": "no pixels compared" if not shares else "disagrees" if bad else "agrees"}
+    if bad:
+        log.warning("the calibration in use disagrees with the driver's depth_to_rgb in %d of %d frames (median "
+                    "%.1f %% of the pixels land in front of the driver's surface; 0 where both agree): check "
+                    "--calibration or the bag's camera_info and /tf_static", bad, len(checks),
+                    100 * out["in_front_share_median"])
+    return out
 
 
 def _write_overlay(folder, frame, result, log) -> None:

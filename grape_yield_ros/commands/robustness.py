@@ -11,7 +11,10 @@ def add_arguments(p):
     p.add_argument("--json", metavar="OUT.json", help="also write the matrix as JSON")
     p.add_argument("--variants", nargs="+", metavar="NAME",
                    help="sensor variants (default: all, held-out ones included; `random` draws each frame's sensor)")
-    p.add_argument("--profiles", nargs="+", choices=("note10", "azure_kinect"), default=["note10", "azure_kinect"])
+    p.add_argument("--profiles", nargs="+", choices=("note10", "azure_kinect", "azure_kinect_wfov"),
+                   default=["note10", "azure_kinect", "azure_kinect_wfov"],
+                   help="sensors (default: all): azure_kinect is its NFOV unbinned mode, azure_kinect_wfov its "
+                        "WFOV 2x2 binned mode")
     p.add_argument("--seeds", type=int, nargs="+", metavar="S", help="field seeds (default: the report seeds)")
     p.add_argument("--vine-seeds", type=int, nargs="+", metavar="S", help="vine seeds (default: the report seeds)")
     p.add_argument("--frames", type=int, default=10, help="field frames per seed (default 10: 30 per cell)")

@@ -17,6 +17,12 @@ def add_arguments(p):
                    help="azure only: raw colour encoding or jpeg on /rgb/image_raw/compressed (default bgra8)")
     p.add_argument("--depth-encoding", choices=("16UC1", "32FC1"), default=None,
                    help="azure only: 16UC1 mm (default) or 32FC1 m")
+    p.add_argument("--depth-mode", choices=("NFOV_UNBINNED", "WFOV_2X2BINNED"), default="NFOV_UNBINNED",
+                   help="azure only: the driver's depth mode; NFOV unbinned 640x576 from 0.5 m (default), WFOV "
+                        "2x2 binned 512x512 in a 120 deg circle from 0.25 m (the scenes then twice as near)")
+    p.add_argument("--driver-registered", action="store_true",
+                   help="azure only: also write the driver's /depth_to_rgb/image_raw and /rgb_to_depth/image_raw "
+                        "(its registration with the true calibration), as the driver does when asked")
     p.add_argument("--jpeg-quality", type=int, default=90, help="JPEG quality of the colour images")
     p.add_argument("--no-noise", action="store_true", help="no depth noise (geometry and ToF bias only)")
     p.add_argument("--orphans", type=int, default=-1,
@@ -63,5 +69,5 @@ def run(args) -> int:
              color_encoding=args.color_encoding, depth_encoding=args.depth_encoding,
              compression=None if args.compression == "none" else args.compression,
              sensor_variant=args.sensor_variant, randomize_sensor=args.randomize_sensor,
-             shade_color=not args.flat_color)
+             shade_color=not args.flat_color, depth_mode=args.depth_mode, driver_registered=args.driver_registered)
     return 0

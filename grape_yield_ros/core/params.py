@@ -139,6 +139,17 @@ class RegistrationParams(StageParams):
     occlusion_tolerance_m: float = param(0.005, "colour->depth reverse mapping: a depth pixel is visible from the "
                                                 "colour camera when within this of its z-buffer cell's nearest depth",
                                          lo=0.0, hi=0.1, unit="m")
+    driver_check_tolerance_m: float = param(0.01, "the check against the driver's depth_to_rgb (azure): a depth "
+                                                  "pixel mapped by this calibration is on the surface the driver "
+                                                  "registered there when within this, or driver_check_tolerance_rel "
+                                                  "x its depth", lo=0.0, hi=0.5, unit="m")
+    driver_check_tolerance_rel: float = param(0.02, "the check against the driver's depth_to_rgb: the relative "
+                                                    "part of the tolerance (x depth)", lo=0.0, hi=0.5)
+    driver_check_max_in_front: float = param(0.02, "the check against the driver's depth_to_rgb: where the two "
+                                                   "calibrations agree no pixel lands in front of the nearest surface "
+                                                   "the driver saw there (its z-buffer keeps the nearest); above this "
+                                                   "share of such pixels the frame's calibration is reported as "
+                                                   "disagreeing", lo=0.0, hi=1.0)
 
 
 @dataclass(frozen=True)

@@ -130,6 +130,20 @@ class Pipeline:
         """The (cached) Registration for a calibration."""
         return self._registrations.get(calib, self.params.registration)
 
+    def driver_check(self, frame: Frame) -> dict | None:
+        """The frame's calibration against the driver's own ``depth_to_rgb`` of the same capture
+        (:meth:`Registration.agreement` on the unfiltered depth), with ``agrees``: at most
+        ``registration.driver_check_max_in_front`` of the pixels land in front of the driver's
+        surface. None when the frame has no such image (the driver was not asked for it)."""
+        registered = frame.extras.get("depth_to_rgb")
+        if registered is None:
+            return None
+        rp = self.params.registration
+        r = self.registration(frame.calibration).agreement(frame.depth_m, registered, rp.driver_check_tolerance_m,
+                                                            rp.driver_check_tolerance_rel)
+        r["agrees"] = None if r["in_front_share"] is None else r["in_front_share"] <= rp.driver_check_max_in_front
+        return r
+
     def detect_colour(self, frame: Frame, depth_m: np.ndarray):
         """YOLO on the frame's colour image over the scales its depth calls for; boxes in
         full-resolution colour pixels."""

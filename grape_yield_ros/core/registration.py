@@ -664,6 +664,42 @@ class Registration:
             return _gather(m, d.ravel(), rays_d, s.cell, zbuf, zidx, flat, s.uo, s.vo, same,
                            cw / zw, ch / zh, cw, ch)
 
+    def agreement(self, depth_m: np.ndarray, registered_m: np.ndarray, tolerance_m: float = 0.01,
+                  tolerance_rel: float = 0.02) -> dict:
+        """How well this calibration's registration agrees with a depth image already registered
+        to the colour camera by someone else (the Azure Kinect driver's ``depth_to_rgb``, made with
+        its factory calibration): each depth pixel mapped by eq. 1-4 is compared, in colour-frame
+        z, with the registered depth where it lands (the same surface: within ``tolerance_m`` or
+        ``tolerance_rel`` x z).
+
+        Returns ``pixels`` (compared), ``in_front_share``: pixels that land in front of the
+        surface registered there, which a z-buffer that keeps the nearest surface never shows
+        where the two calibrations agree (noise aside), so it is the share that measures a wrong
+        calibration; ``behind_share``: pixels behind it (also occlusion: a surface hidden from
+        the colour camera); ``median_abs_mm``."""
+        d = self._depth_array(depth_m)
+        reg = np.asarray(registered_m, dtype=np.float32)
+        if reg.ndim != 2:
+            raise ValueError(f"registered depth must be (H, W) metres, got shape {reg.shape}")
+        cam = self.color_camera(reg.shape[1], reg.shape[0])
+        with self._lock:
+            s = self._forward(d, cam)
+            uo, vo, zo = s.uo.copy(), s.vo.copy(), s.zo.copy()
+        ok = uo > _INVALID
+        iu = np.rint(np.where(ok, uo, -1)).astype(np.int64)
+        iv = np.rint(np.where(ok, vo, -1)).astype(np.int64)
+        ok &= (iu >= 0) & (iu < reg.shape[1]) & (iv >= 0) & (iv < reg.shape[0])
+        zr = np.full(zo.shape, np.nan, np.float32)
+        zr[ok] = reg[iv[ok], iu[ok]]
+        ok &= np.isfinite(zr) & (zr > 0)
+        if not ok.any():
+            return {"pixels": 0, "in_front_share": None, "behind_share": None, "median_abs_mm": None}
+        diff = zo[ok] - zr[ok]
+        tol = np.maximum(tolerance_m, tolerance_rel * zr[ok])
+        return {"pixels": int(ok.sum()), "in_front_share": round(float(np.mean(diff < -tol)), 4),
+                "behind_share": round(float(np.mean(diff > tol)), 4),
+                "median_abs_mm": round(float(np.median(np.abs(diff))) * 1e3, 2)}
+
     def color_to_depth(self, uv_color: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
         """Reverse mapping (paper s.4.4): colour pixels -> nearest registered depth pixel.
 

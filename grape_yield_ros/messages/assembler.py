@@ -188,11 +188,15 @@ class FrameAssembler:
     ``stats`` counts messages per kind, ``frames``, ``unpaired_color``,
     ``unpaired_depth``, ``missing_confidence``, ``missing_ir``, ``dropped_bad``.
     ``strict_aux`` (set by the bag reader at damage): drop frames whose confidence/IR
-    image was lost, counted in ``incomplete_at_damage``.
+    image was lost, counted in ``incomplete_at_damage``. ``driver_registered``: also take the
+    driver's ``depth_to_rgb`` depth (the profile's), matched to the depth stamp like the IR, into
+    ``Frame.extras["depth_to_rgb"]`` (float32 metres in the colour geometry); a frame does not
+    wait for it unless ``expect_aux["depth_to_rgb"]`` says the input carries it.
     """
 
     def __init__(self, profile: P.Profile | str, params: IngestParams = IngestParams(), calibration=None,
-                 where: str = "input", color_topic: str | None = None, source: str = ""):
+                 where: str = "input", color_topic: str | None = None, source: str = "",
+                 driver_registered: bool = False):
         self.prof = P.get_profile(profile) if isinstance(profile, str) else profile
         self.params = params
         self.where = where
@@ -202,13 +206,13 @@ class FrameAssembler:
         self.color_topic = color_topic
         self.pairer = StampPairer(int(round(params.pair_tolerance_ms * 1e6)))
         self.stats: collections.Counter = collections.Counter()
-        self.aux: dict[str, list] = {"confidence": [], "ir": []}
+        self.aux: dict[str, list] = {"confidence": [], "ir": [], "depth_to_rgb": []}
         self.fixes: collections.deque = collections.deque(maxlen=256)
         self.imus: collections.deque = collections.deque(maxlen=4096)
         self.waiting: list = []
         self.strict_aux = False
         #: per aux kind: False when the input is known not to carry that stream (bags)
-        self.expect_aux: dict[str, bool] = {}
+        self.expect_aux: dict[str, bool] = {"depth_to_rgb": False}
         self.aux_watermark: dict[str, int] = {}
         self.depth_watermark: int | None = None
         #: per side stream ("fix", "imu"): True makes frames wait for it (bags that carry it);
@@ -219,8 +223,10 @@ class FrameAssembler:
                  P.TF_STATIC_TOPIC: "tf", self.prof.color_compressed: "color"}
         if self.prof.color_raw:
             kinds[self.prof.color_raw] = "color"
-        for t, k in ((self.prof.confidence, "confidence"), (self.prof.ir, "ir"), (self.prof.fix, "fix"),
-                     (self.prof.imu, "imu")):
+        #: the topic of each aux kind ("": none)
+        self.aux_topics = {"confidence": self.prof.confidence, "ir": self.prof.ir,
+                           "depth_to_rgb": self.prof.depth_to_rgb if driver_registered else ""}
+        for k, t in (*self.aux_topics.items(), ("fix", self.prof.fix), ("imu", self.prof.imu)):
             if t:
                 kinds[t] = k
         self.kinds = kinds
@@ -259,7 +265,7 @@ class FrameAssembler:
         It can no longer come once that stream has moved past ``ds`` or, for a stream never
         seen at all, once a later depth image has arrived.
         """
-        for kind, topic in (("confidence", self.prof.confidence), ("ir", self.prof.ir)):
+        for kind, topic in self.aux_topics.items():
             if not topic or not self.expect_aux.get(kind, True):
                 continue
             if any(abs(s - ds) <= _AUX_TOL_NS for s, _, _ in self.aux[kind]):
@@ -302,7 +308,7 @@ class FrameAssembler:
                 return self._emit(self.pairer.push("b", stamp, msg))
             if kind in self.aux:
                 self.aux_watermark[kind] = max(stamp, self.aux_watermark.get(kind, stamp))
-                arr = decode_confidence(msg) if kind == "confidence" else decode_ir(msg)
+                arr = {"confidence": decode_confidence, "ir": decode_ir, "depth_to_rgb": decode_depth}[kind](msg)
                 bisect.insort(self.aux[kind], (stamp, id(arr), arr))
                 if len(self.aux[kind]) > 64:  # never grows beyond a small window
                     del self.aux[kind][0]
@@ -379,11 +385,14 @@ class FrameAssembler:
                                    f"the calibration's depth camera is {cal.depth.width}x{cal.depth.height}")
         conf = self._aux_take("confidence", ds, self.prof.confidence)
         ir = self._aux_take("ir", ds, self.prof.ir)
+        registered = self._aux_take("depth_to_rgb", ds, self.aux_topics["depth_to_rgb"])
         if self.strict_aux and ((conf is None and st["confidence_messages"]) or (ir is None and st["ir_messages"])):
             st["incomplete_at_damage"] += 1
             return None
         kw: dict[str, Any] = {}
         extras: dict[str, Any] = {"depth_encoding": d["encoding"]}
+        if registered is not None:
+            extras["depth_to_rgb"] = registered
         if hasattr(cmsg, "format"):
             kw["color_compressed"] = compressed_bytes(cmsg)
             kw["color_format"] = compressed_format(cmsg)

@@ -23,7 +23,10 @@ class Profile:
     ``confidence``: mono8 confidence image topic (note10) or "" ; ``ir``: mono16 IR (azure) or "".
     ``tf_parent``: the frame /tf_static hangs the cameras from as written by
     :class:`~grape_yield_ros.bag.writer.InputBagWriter` (the colour frame for note10,
-    ``camera_base`` for azure); readers follow any chain.
+    ``camera_base`` for azure); readers follow any chain. ``depth_to_rgb`` / ``rgb_to_depth``
+    (azure): the driver's own registration, published when it is asked to: the depth in the
+    colour camera's geometry (``process`` checks the calibration against it) and the colour in
+    the depth camera's (read past).
     """
 
     name: str
@@ -41,6 +44,8 @@ class Profile:
     imu_frame: str
     fix_frame: str
     tf_parent: str
+    depth_to_rgb: str = ""
+    rgb_to_depth: str = ""
 
     def topics(self) -> dict[str, str]:
         """{topic: msgtype} of every topic this profile may have."""
@@ -48,7 +53,7 @@ class Profile:
              self.depth_info: CAMERA_INFO, self.imu: IMU, TF_STATIC_TOPIC: TF}
         if self.color_raw:
             d[self.color_raw] = IMAGE
-        for t in (self.confidence, self.ir):
+        for t in (self.confidence, self.ir, self.depth_to_rgb, self.rgb_to_depth):
             if t:
                 d[t] = IMAGE
         if self.fix:
@@ -90,6 +95,8 @@ AZURE_KINECT = Profile(
     imu_frame="imu_link",
     fix_frame="",
     tf_parent="camera_base",
+    depth_to_rgb="/depth_to_rgb/image_raw",
+    rgb_to_depth="/rgb_to_depth/image_raw",
 )
 
 PROFILES: dict[str, Profile] = {p.name: p for p in (NOTE10, AZURE_KINECT)}

@@ -9,9 +9,13 @@ Sensor geometry (jittered per seed so that nothing downstream can hard-code it):
   Note 10+ DepthVision camera); colour 4032x3024, fx ~ 3000 px (the 26 mm-equivalent main
   camera, about 68 deg); the ToF sits 1-2 cm beside the main camera, rotation < 1 deg;
   no lens distortion model (the paper makes no correction, section 2.2.1).
-* ``azure_kinect``: NFOV unbinned depth 640x576, fx ~ 504 px; colour 1280x720, fx ~ 608 px;
-  both with ``rational_polynomial`` distortion as the Azure driver publishes; depth ->
-  colour about 32 mm along x with a ~6 deg tilt about x (the colour camera looks slightly
+* ``azure_kinect``: colour 1280x720, fx ~ 608 px; depth in one of the driver's modes
+  (:data:`DEPTH_MODES`): ``NFOV_UNBINNED`` 640x576, fx ~ 504 px, 75x65 deg, ranges 0.5-3.86 m;
+  ``WFOV_2X2BINNED`` 512x512, fx ~ 252 px, a 120 deg circle (the corners see nothing), ranges
+  0.25-2.88 m. Both are windows of one 1024x1024 sensor behind one lens, so WFOV binned is
+  the NFOV camera moved by the crop offset and halved, with the same distortion coefficients.
+  Both cameras carry ``rational_polynomial`` distortion as the Azure driver publishes; depth
+  -> colour about 32 mm along x with a ~6 deg tilt about x (the colour camera looks slightly
   down relative to the depth camera).
 """
 
@@ -25,6 +29,12 @@ import numpy as np
 from ..core.types import Calibration, CameraModel
 
 PROFILES = ("note10", "azure_kinect")
+#: the Azure Kinect's depth modes simulated (the driver's ``depth_mode`` names)
+DEPTH_MODES = ("NFOV_UNBINNED", "WFOV_2X2BINNED")
+#: where the NFOV unbinned window (640x576) sits on the 1024x1024 sensor, px
+NFOV_OFFSET_PX = (192.0, 188.0)
+#: WFOV: half the field of view, degrees (pixels beyond it see nothing)
+WFOV_HALF_ANGLE_DEG = 60.0
 SCENES = ("field", "lab", "vine", "checkerboard")
 CULTIVARS = ("chardonnay", "red")
 
@@ -60,6 +70,8 @@ class SimParams:
     max_range_m: float = 4.0              #: no return beyond this range
     min_range_m: float = 0.10             #: note10: no return nearer than this
     azure_min_range_m: float = 0.40       #: azure NFOV: nearer returns saturate and are invalidated
+    azure_wfov_min_range_m: float = 0.20  #: azure WFOV binned: the same, its specified 0.25 m scaled as NFOV's 0.5 m is
+    azure_wfov_max_range_m: float = 2.88  #: azure WFOV binned: no return beyond this range (its specified limit)
     supersample: int = 2                  #: sub-samples per depth pixel along each axis
 
     # --- colour --------------------------------------------------------------------------
@@ -89,11 +101,14 @@ def _rot(axis: str, deg: float) -> np.ndarray:
     return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
 
 
-def make_calibration(profile: str, rng: np.random.Generator) -> Calibration:
+def make_calibration(profile: str, rng: np.random.Generator, depth_mode: str = "NFOV_UNBINNED") -> Calibration:
     """The synthetic device's calibration for one bag, jittered by ``rng``.
 
-    Returns a :class:`Calibration` (``X_c = R X_d + T``, metres).
+    Returns a :class:`Calibration` (``X_c = R X_d + T``, metres). ``depth_mode``: the Azure
+    Kinect's (:data:`DEPTH_MODES`); the same draws of ``rng`` whatever the mode.
     """
+    if depth_mode not in DEPTH_MODES:
+        raise ValueError(f"unknown depth mode {depth_mode!r}")
     j = lambda s: 1.0 + rng.uniform(-s, s)  # noqa: E731
     if profile == "note10":
         fxd = 500.0 * j(0.04)
@@ -122,5 +137,17 @@ def make_calibration(profile: str, rng: np.random.Generator) -> Calibration:
         R = _rot("x", rng.uniform(5.5, 6.5)) @ _rot("y", rng.uniform(-0.3, 0.3)) @ _rot("z", rng.uniform(-0.3, 0.3))
         T = np.array([-0.032 + rng.uniform(-0.0008, 0.0008), -0.0020 + rng.uniform(-0.0005, 0.0005),
                       0.0040 + rng.uniform(-0.0005, 0.0005)])
+        if depth_mode == "WFOV_2X2BINNED":
+            depth = wfov_binned(depth)
         return Calibration(color, depth, R, T)
     raise ValueError(f"unknown profile {profile!r}")
+
+
+def wfov_binned(nfov: CameraModel) -> CameraModel:
+    """The WFOV 2x2-binned depth camera (512x512) of the lens whose NFOV unbinned window is
+    ``nfov``: the window moved back onto the full sensor, every pixel 2x2 binned."""
+    K = np.array(nfov.K, float)
+    ox, oy = NFOV_OFFSET_PX
+    # pixel centres: full-sensor u_f = u + ox; binned u_b = (u_f + 0.5) / 2 - 0.5
+    Kb = [[K[0, 0] / 2, 0, (K[0, 2] + ox + 0.5) / 2 - 0.5], [0, K[1, 1] / 2, (K[1, 2] + oy + 0.5) / 2 - 0.5], [0, 0, 1]]
+    return CameraModel(512, 512, Kb, np.array(nfov.D, float), nfov.model)

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..core.types import Calibration
 from ..errors import ParameterError
-from .config import PROFILES, SCENES, SimParams, make_calibration
+from .config import DEPTH_MODES, PROFILES, SCENES, WFOV_HALF_ANGLE_DEG, SimParams, make_calibration
 from .render import flat_color, make_canvas, render_color, render_depth
 from .sensor import VARIANTS, random_sensor, sensor_variant as sensor_variant_model
 from .scene import Scene, moved
@@ -105,12 +105,17 @@ def _board_truth(scene: Scene, cal: Calibration) -> dict:
 class _SceneSource:
     """Yields one :class:`Scene` per capture index for a profile and scene kind."""
 
-    def __init__(self, profile: str, kind: str, seed: int, cal: Calibration, p: SimParams):
+    def __init__(self, profile: str, kind: str, seed: int, cal: Calibration, p: SimParams,
+                 depth_mode: str = "NFOV_UNBINNED"):
         self.profile, self.kind, self.seed, self.cal, self.p = profile, kind, seed, cal, p
-        # the Azure Kinect's NFOV mode sees nothing nearer than 0.5 m (p.min_range_m)
-        self.depth_range = (0.15, 0.40) if profile == "note10" else (0.50, 0.75)
-        self.lab_d = 0.200 if profile == "note10" else 0.550
-        self.board_range = (0.25, 0.45) if profile == "note10" else (0.55, 0.90)
+        # the Azure Kinect's NFOV mode sees nothing nearer than 0.5 m, its WFOV binned mode reaches
+        # 0.25 m at half the pixels per degree: the rover drives about twice as near
+        if profile == "note10":
+            self.depth_range, self.lab_d, self.board_range = (0.15, 0.40), 0.200, (0.25, 0.45)
+        elif depth_mode == "WFOV_2X2BINNED":
+            self.depth_range, self.lab_d, self.board_range = (0.27, 0.42), 0.320, (0.30, 0.50)
+        else:
+            self.depth_range, self.lab_d, self.board_range = (0.50, 0.75), 0.550, (0.55, 0.90)
         self._lab = None
         self._angles: list = []
         self._base = None
@@ -161,7 +166,8 @@ class _SceneSource:
 def simulate(profile: str, scene: str, frames: int, seed: int, out: str | os.PathLike, *,
              params: SimParams = SimParams(), color_encoding: str | None = None, depth_encoding: str | None = None,
              compression: str | None = None, overwrite: bool = True, truth_path: str | None = None,
-             sensor_variant: str = "default", randomize_sensor: bool = False, shade_color: bool = True) -> dict:
+             sensor_variant: str = "default", randomize_sensor: bool = False, shade_color: bool = True,
+             depth_mode: str = "NFOV_UNBINNED", driver_registered: bool = False) -> dict:
     """Write a synthetic bag at ``out`` and its ground truth at ``OUT.truth.json``.
 
     Returns the truth dictionary. ``out`` ending in ``.mcap`` is a bare MCAP file,
@@ -170,6 +176,9 @@ def simulate(profile: str, scene: str, frames: int, seed: int, out: str | os.Pat
     :data:`.sensor.RANDOM_RANGES` instead (the scene and truth are the same either way).
     ``shade_color=False`` writes a flat grey colour image (the colour camera's ray cast,
     and so the truth's visibility in colour, is still made): for depth-only studies.
+    ``depth_mode``: the Azure Kinect's (:data:`.config.DEPTH_MODES`); note10 has one.
+    ``driver_registered`` (azure): also write the driver's ``depth_to_rgb`` and ``rgb_to_depth``
+    (:func:`driver_registration`, with the true calibration) beside each depth image.
     """
     from ..bag.writer import InputBagWriter
 
@@ -181,18 +190,24 @@ def simulate(profile: str, scene: str, frames: int, seed: int, out: str | os.Pat
         raise ParameterError("scene", scene, ", ".join(SCENES))
     if int(frames) < 0:
         raise ParameterError("frames", frames, "an integer >= 0")
+    if depth_mode not in DEPTH_MODES or (profile == "note10" and depth_mode != "NFOV_UNBINNED"):
+        raise ParameterError("depth_mode", depth_mode, ", ".join(DEPTH_MODES) + " (azure_kinect; note10 has one)")
+    wfov = depth_mode == "WFOV_2X2BINNED"
+    if driver_registered and profile != "azure_kinect":
+        raise ParameterError("driver_registered", driver_registered, "False for note10 (the phone has no such topics)")
     p = params
     out = Path(out)
     truth_path = Path(truth_path) if truth_path else _truth_path(out)
-    cal = make_calibration(profile, np.random.default_rng([seed, 1]))
-    src = _SceneSource(profile, scene, seed, cal, p)
+    cal = make_calibration(profile, np.random.default_rng([seed, 1]), depth_mode)
+    src = _SceneSource(profile, scene, seed, cal, p, depth_mode)
     n_orph = p.orphans if p.orphans >= 0 else int(frames) // 5
     orphan_at = set(np.random.default_rng([seed, 4]).choice(max(int(frames), 1), size=min(n_orph, int(frames)),
                                                             replace=False).tolist()) if frames else set()
-    dcv = make_canvas(cal.depth, p.supersample)
+    dcv = make_canvas(cal.depth, p.supersample, max_half_angle_deg=WFOV_HALF_ANGLE_DEG if wfov else None)
     ccv = make_canvas(cal.color, 1, need_rays=False)
     aperture = (p.aperture_mm if profile == "note10" else p.azure_aperture_mm) * 1e-3
-    min_range = p.min_range_m if profile == "note10" else p.azure_min_range_m
+    min_range = p.min_range_m if profile == "note10" else p.azure_wfov_min_range_m if wfov else p.azure_min_range_m
+    pd = p.replace(max_range_m=p.azure_wfov_max_range_m) if wfov else p   # the depth camera's own range
     trng = np.random.default_rng([seed, 7])
     color_offset = trng.uniform(*p.color_offset_ms) * 1e6
     t = T0_NS + int(trng.integers(0, 8 * 3600)) * 1_000_000_000
@@ -201,8 +216,9 @@ def simulate(profile: str, scene: str, frames: int, seed: int, out: str | os.Pat
     truth = {"profile": profile, "scene": scene, "seed": int(seed), "frames": [],
              "generator": {"name": "grape_yield_ros.sim", "params": _params_dict(p)},
              "calibration": cal.to_dict(),
-             "sensor_variant": "random" if randomize_sensor else sensor_variant}
-    fixed_sensor = sensor_variant_model(sensor_variant, profile)
+             "sensor_variant": "random" if randomize_sensor else sensor_variant,
+             **({"depth_mode": depth_mode} if profile == "azure_kinect" else {})}
+    fixed_sensor = sensor_variant_model(sensor_variant, profile, depth_mode)
     kw = {}
     if profile == "azure_kinect":
         kw["depth_encoding"] = depth_encoding or "16UC1"
@@ -225,15 +241,15 @@ def simulate(profile: str, scene: str, frames: int, seed: int, out: str | os.Pat
                 # a capture whose colour frame was lost: depth only, well away from any colour stamp
                 osc, _ = src.scene(idx, np.random.default_rng([seed, 8, idx])) if scene != "lab" else (None, None)
                 if osc is not None:
-                    od = render_depth(osc, cal.depth, p, np.random.default_rng([seed, 9, idx]),
+                    od = render_depth(osc, cal.depth, pd, np.random.default_rng([seed, 9, idx]),
                                       quantise_depth16=profile == "note10", cv=dcv, min_range_m=min_range,
                                       sensor=fixed_sensor)
                     _write_depth(w, profile, t, od)
                     t += int(1e9 / p.azure_rate_hz) if profile == "azure_kinect" else int(1.5e9)
             sc, info = src.scene(idx, srng)
-            sensor = random_sensor(np.random.default_rng([seed, 10, idx]), profile) if randomize_sensor \
+            sensor = random_sensor(np.random.default_rng([seed, 10, idx]), profile, depth_mode) if randomize_sensor \
                 else fixed_sensor
-            dr = render_depth(sc, cal.depth, p, nrng, quantise_depth16=profile == "note10", cv=dcv,
+            dr = render_depth(sc, cal.depth, pd, nrng, quantise_depth16=profile == "note10", cv=dcv,
                               min_range_m=min_range, sensor=sensor)
             if shade_color:
                 cr = render_color(sc, cal.color, cal.R, cal.T, p, seed * 1000 + idx, aperture, cv=ccv)
@@ -248,6 +264,8 @@ def simulate(profile: str, scene: str, frames: int, seed: int, out: str | os.Pat
             else:
                 _write_depth(w, profile, t, dr)
                 w.write_color(tc, cr.image)
+            if driver_registered:   # the driver registers a capture that has both images
+                w.write_registered(t, *driver_registration(dr.depth_m, cr.image, cal))
             if profile == "note10":
                 lat += np.cos(heading) * trng.uniform(1, 3) / 111_000.0
                 lon += np.sin(heading) * trng.uniform(1, 3) / (111_000.0 * np.cos(np.deg2rad(lat)))
@@ -269,6 +287,49 @@ def simulate(profile: str, scene: str, frames: int, seed: int, out: str | os.Pat
     _write_json_atomic(truth_path, truth)
     log.info("wrote %s and %s in %.1f s", out, truth_path, time.perf_counter() - t_start)
     return truth
+
+
+def driver_registration(depth_m: np.ndarray, color_bgr: np.ndarray, cal: Calibration) -> tuple[np.ndarray, np.ndarray]:
+    """What the Azure Kinect driver publishes as ``depth_to_rgb`` and ``rgb_to_depth``: the measured
+    depth splatted into the colour camera (z in the colour frame, the nearest surface winning,
+    each depth pixel covering its footprint there; NaN where none lands) and the colour sampled at
+    each depth pixel (black where none). OpenCV's camera models, not the pipeline's registration."""
+    import cv2
+
+    dc, cc = cal.depth, cal.color
+    v, u = np.nonzero(np.isfinite(depth_m) & (depth_m > 0))
+    z = depth_m[v, u].astype(np.float64)
+    xy = cv2.undistortPoints(np.stack([u, v], 1).astype(np.float64)[:, None], dc.K, dc.D).reshape(-1, 2)
+    Xc = (np.column_stack([xy * z[:, None], z]) @ cal.R.T) + cal.T
+    front = Xc[:, 2] > 1e-3
+    uv = np.full((len(z), 2), np.nan)
+    if front.any():
+        uv[front] = cv2.projectPoints(Xc[front], np.zeros(3), np.zeros(3), cc.K, cc.D)[0].reshape(-1, 2)
+    # a depth pixel's footprint in the colour image: the ratio of the focal lengths at these depths
+    r = int(np.ceil(0.5 * cc.fx / dc.fx * float(np.nanmedian(z / np.maximum(Xc[:, 2], 1e-3))) if len(z) else 0))
+    ok = np.isfinite(uv).all(1)
+    cells, zs = [], []
+    for du in range(-r, r + 1):
+        for dv in range(-r, r + 1):
+            iu, iv = np.rint(uv[ok, 0]).astype(int) + du, np.rint(uv[ok, 1]).astype(int) + dv
+            m = (iu >= 0) & (iu < cc.width) & (iv >= 0) & (iv < cc.height)
+            cells.append(iv[m] * cc.width + iu[m])
+            zs.append(Xc[ok, 2][m])
+    cells, zs = (np.concatenate(a) if a else np.empty(0) for a in (cells, zs))
+    cells = cells.astype(np.int64)
+    # the nearest surface wins; the samples of that surface (within 2 cm of the nearest) are
+    # averaged, as the driver's mesh interpolates between its vertices
+    zmin = np.full(cc.height * cc.width, np.inf)
+    np.minimum.at(zmin, cells, zs)
+    near = zs <= zmin[cells] + 0.02
+    acc = np.bincount(cells[near], zs[near], minlength=zmin.size)
+    n = np.bincount(cells[near], minlength=zmin.size)
+    d2r = np.where(n > 0, acc / np.maximum(n, 1), np.nan).reshape(cc.height, cc.width).astype(np.float32)
+    mapx = np.full((dc.height, dc.width), -1.0, np.float32)
+    mapy = np.full((dc.height, dc.width), -1.0, np.float32)
+    mapx[v[ok], u[ok]], mapy[v[ok], u[ok]] = uv[ok, 0], uv[ok, 1]
+    r2d = cv2.remap(color_bgr, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    return d2r, r2d
 
 
 def _write_depth(w, profile, stamp, dr) -> None:

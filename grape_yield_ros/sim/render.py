@@ -51,6 +51,8 @@ class Canvas:
     float32 canvas pixel of each image sub-sample (None: canvas == image grid).
     ``mask``: (H, W) bool canvas pixels that some image sub-sample uses.
     ``rays``: (H_img*ss, W_img*ss, 3) float64 unit ray direction of each image sub-sample.
+    ``in_view``: (H_img*ss, W_img*ss) bool sub-samples inside the lens's field of view (None:
+    all of them); the others see nothing.
     """
 
     fx: float
@@ -62,9 +64,14 @@ class Canvas:
     map_uv: np.ndarray | None
     mask: np.ndarray
     rays: np.ndarray
+    in_view: np.ndarray | None = None
 
 
-def make_canvas(cam: CameraModel, ss: int = 1, need_rays: bool = True) -> Canvas:
+def make_canvas(cam: CameraModel, ss: int = 1, need_rays: bool = True,
+                max_half_angle_deg: float | None = None) -> Canvas:
+    """The canvas of ``cam`` at ``ss`` sub-samples per pixel. ``max_half_angle_deg``: the lens
+    sees nothing beyond this angle off its axis (a fisheye's circle: the Azure Kinect's WFOV);
+    those sub-samples, and any whose undistortion does not project back onto it, are out of view."""
     Wi, Hi = cam.width * ss, cam.height * ss
     us = (np.arange(Wi) + 0.5) / ss - 0.5
     vs = (np.arange(Hi) + 0.5) / ss - 0.5
@@ -84,6 +91,13 @@ def make_canvas(cam: CameraModel, ss: int = 1, need_rays: bool = True) -> Canvas
     pts = np.stack([uu.ravel(), vv.ravel()], 1).astype(np.float64)[:, None, :]
     und = cv2.undistortPoints(pts, cam.K, cam.D, R=None, P=None,
                               criteria=(cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)).reshape(Hi, Wi, 2)
+    in_view = None
+    if max_half_angle_deg is not None:
+        back, _ = cv2.projectPoints(np.concatenate([und.reshape(-1, 2), np.ones((Hi * Wi, 1))], 1),
+                                    np.zeros(3), np.zeros(3), cam.K, cam.D)
+        err = np.linalg.norm(back.reshape(Hi, Wi, 2) - pts.reshape(Hi, Wi, 2), axis=2)
+        in_view = (err < 0.01) & (np.hypot(und[..., 0], und[..., 1]) <= np.tan(np.deg2rad(max_half_angle_deg)))
+        und = np.where(in_view[..., None], und, 0.0)
     fx, fy = cam.fx * ss, cam.fy * ss
     xmin, xmax = und[..., 0].min(), und[..., 0].max()
     ymin, ymax = und[..., 1].min(), und[..., 1].max()
@@ -102,7 +116,7 @@ def make_canvas(cam: CameraModel, ss: int = 1, need_rays: bool = True) -> Canvas
     if need_rays:
         rays = np.concatenate([und, np.ones((Hi, Wi, 1))], axis=2)
         rays /= np.linalg.norm(rays, axis=2, keepdims=True)
-    return Canvas(fx, fy, cx, cy, W, H, map_uv, mask, rays)
+    return Canvas(fx, fy, cx, cy, W, H, map_uv, mask, rays, in_view)
 
 
 @dataclass
@@ -197,6 +211,8 @@ def render_depth(scene: Scene, cam: CameraModel, p: SimParams, rng: np.random.Ge
     cs = cast(scene, cv)
     z = _sample(cv, cs.z).astype(np.float64)
     ids = _sample(cv, cs.ids)
+    if cv.in_view is not None:
+        ids = np.where(cv.in_view, ids, -1)
     nrm = _sample(cv, cs.n).astype(np.float64)
     rays = cv.rays
     hit = ids >= 0
