@@ -105,6 +105,8 @@
       patch_min_spread: 0.15
       knn_k: 3
       knn_max_radii: 8.0
+      bunch_link_radii: 2.5
+      background_behind_m: 0.1
     sizing:
       method: colour
       min_radius_px: 20.0

@@ -91,3 +91,19 @@ def test_isolated():
     c = np.array([[0, 0, 0], [0.01, 0, 0], [0, 0.01, 0], [0.01, 0.01, 0], [1, 1, 1]], float)
     assert isolated(c, 2, 0.05).tolist() == [False] * 4 + [True]
     assert not isolated(c[:2], 3, 0.05).any()
+
+
+def test_background_bunches_are_those_behind_the_largest():
+    from grape_yield_ros.core.fusion import background_bunches
+
+    R = 0.007
+    grid = np.array([[0.013 * i, 0.013 * j, 0.0] for i in range(5) for j in range(6)])     # touching berries
+    a = grid + [0.0, 0.0, 0.60]                    # the largest bunch
+    a_part = grid[:6] + [0.12, 0.0, 0.62]          # a part of it past a gap, at its depth
+    behind = grid[:20] + [-0.2, 0.1, 0.85]         # further back (another bunch, out of focus)
+    front = grid[:8] + [0.2, -0.1, 0.45]           # a smaller bunch in front: not background
+    c = np.vstack([a, a_part, behind, front])
+    back = background_bunches(c, 2.5 * R, 0.10)
+    assert back.tolist() == [False] * (30 + 6) + [True] * 20 + [False] * 8
+    assert not background_bunches(c, 2.5 * R, 0.0).any()
+    assert not background_bunches(c[:1], 2.5 * R, 0.1).any()

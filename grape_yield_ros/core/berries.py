@@ -65,6 +65,11 @@ class Berries:
     def __len__(self) -> int:
         return int(self.centres_m.shape[0])
 
+    def take(self, idx) -> "Berries":
+        """The berries at ``idx`` (indices or a boolean mask), every field with them."""
+        return Berries(self.centres_m[idx], self.radius_m[idx], self.uv_color[idx], self.score[idx], self.source[idx],
+                       self.radius_rgb_m[idx], self.size_source[idx])
+
 
 @dataclass(frozen=True)
 class YieldFigures:

@@ -25,6 +25,13 @@ has registered depth at less than ``snapping.min_depth_fill`` of its points
    grows in a bunch, and a row of boxes along a cane has neither;
 4. a berry whose ``fusion.knn_k`` nearest neighbours lie further than ``fusion.knn_max_radii``
    radii (their median) is isolated (a berry does not grow alone): dropped.
+
+**Background bunches** (every detector, :func:`background_bunches`): berries within
+``fusion.bunch_link_radii`` radii of one another are one bunch (connected in 3D); a bunch whose
+median depth lies more than ``fusion.background_behind_m`` behind the largest bunch's is a
+bunch further back (the paper's out-of-focus background bunches), and its berries are dropped.
+Only bunches behind the largest are dropped, so a bunch of interest split by a gap, or nearer
+than the largest, stays.
 """
 
 from __future__ import annotations
@@ -217,7 +224,7 @@ def merge_converged(yolo: Berries, prior_radius_m: float, params: FusionParams) 
     """Step 1: snapped YOLO berries within ``merge_radii`` radii of a better-scored one are merged."""
     if len(yolo) < 2:
         return yolo
-    return _take(yolo, _merge_close(yolo.centres_m, yolo.score, params.merge_radii * prior_radius_m))
+    return yolo.take(_merge_close(yolo.centres_m, yolo.score, params.merge_radii * prior_radius_m))
 
 
 def fuse(yolo: Berries, depth: Berries, prior_radius_m: float, params: FusionParams) -> Berries:
@@ -255,18 +262,13 @@ def fuse(yolo: Berries, depth: Berries, prior_radius_m: float, params: FusionPar
         alone = alone[near | in_a_patch(yolo.centres_m, alone, params.patch_radii * R, params.patch_min_neighbours,
                                         params.patch_min_spread)]
     if len(alone):
-        parts.append(_take(yolo, alone))
+        parts.append(yolo.take(alone))
     if np.any(claimed_by < 0):
-        parts.append(_take(depth, np.flatnonzero(claimed_by < 0)))
+        parts.append(depth.take(np.flatnonzero(claimed_by < 0)))
     out = concat(parts)
     if len(out) and params.knn_k > 0:
-        out = _take(out, np.flatnonzero(~isolated(out.centres_m, params.knn_k, params.knn_max_radii * R)))
+        out = out.take(np.flatnonzero(~isolated(out.centres_m, params.knn_k, params.knn_max_radii * R)))
     return out
-
-
-def _take(b: Berries, idx) -> Berries:
-    return Berries(b.centres_m[idx], b.radius_m[idx], b.uv_color[idx], b.score[idx], b.source[idx],
-                   b.radius_rgb_m[idx])
 
 
 def concat(parts: list[Berries]) -> Berries:
@@ -276,3 +278,22 @@ def concat(parts: list[Berries]) -> Berries:
     return Berries(np.concatenate([p.centres_m for p in parts]), np.concatenate([p.radius_m for p in parts]),
                    np.concatenate([p.uv_color for p in parts]), np.concatenate([p.score for p in parts]),
                    np.concatenate([p.source for p in parts]), np.concatenate([p.radius_rgb_m for p in parts]))
+
+
+def background_bunches(centres: np.ndarray, link_m: float, behind_m: float) -> np.ndarray:
+    """(N,) bool: the berries of bunches (connected components of centres within ``link_m``) whose
+    median depth is more than ``behind_m`` behind the largest bunch's; none with ``behind_m`` 0."""
+    n = len(centres)
+    if n < 2 or behind_m <= 0 or link_m <= 0:
+        return np.zeros(n, bool)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(centres).query_pairs(link_m, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])) if len(pairs) else ([], ([], [])),
+                       shape=(n, n))
+    k, label = connected_components(graph, directed=False)
+    z = np.array([np.median(centres[label == c, 2]) for c in range(k)])
+    largest = int(np.argmax(np.bincount(label, minlength=k)))
+    return z[label] > z[largest] + behind_m

@@ -416,6 +416,14 @@ class FusionParams(StageParams):
                           "berries); 0 = off", lo=0, hi=50)
     knn_max_radii: float = param(8.0, "--detector fused: ... further than this many radii (their median)",
                                  lo=0.0, hi=1000.0)
+    bunch_link_radii: float = param(2.5, "every detector: berries whose centres lie within this many radii are "
+                                         "one bunch (touching berries: 2; a little more for berries larger than "
+                                         "the prior)", lo=0.0, hi=100.0)
+    background_behind_m: float = param(0.10, "every detector: a bunch whose median depth lies further than this "
+                                             "behind the largest bunch's is a background bunch, and its berries "
+                                             "are dropped (a bunch's visible berries lie within a few cm of its "
+                                             "median depth); 0 = keep every bunch (a rover that counts a whole "
+                                             "canopy)", lo=0.0, hi=100.0, unit="m")
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .berries import Berries, YieldFigures, yield_figures
-from .fusion import fuse, merge_converged, snapped_yolo_berries
+from .fusion import background_bunches, fuse, merge_converged, snapped_yolo_berries
 from .depth_berries import DepthBerryDetector, DepthPeaks, berries_from_peaks
 from .depth_filter import smooth_depth
 from .params import PipelineParams
@@ -191,15 +191,18 @@ class Pipeline:
         when not given)."""
         R = self.prior_radius_m
         if det is None:
-            return Berries() if self.detector == "yolo" else depth_berries
-        if smoothed_m is None:
-            smoothed_m = smooth_depth(depth_m, self.params.peaks.smooth_px)
-        berries, _ = snapped_yolo_berries(det, depth_m, smoothed_m, self.registration(frame.calibration), R,
-                                          self.params.snapping)
-        berries = merge_converged(berries, R, self.params.fusion)
-        if self.detector == "fused":
-            berries = fuse(berries, depth_berries, R, self.params.fusion)
-        return berries
+            berries = Berries() if self.detector == "yolo" else depth_berries
+        else:
+            if smoothed_m is None:
+                smoothed_m = smooth_depth(depth_m, self.params.peaks.smooth_px)
+            berries, _ = snapped_yolo_berries(det, depth_m, smoothed_m, self.registration(frame.calibration), R,
+                                              self.params.snapping)
+            berries = merge_converged(berries, R, self.params.fusion)
+            if self.detector == "fused":
+                berries = fuse(berries, depth_berries, R, self.params.fusion)
+        fp = self.params.fusion
+        back = background_bunches(berries.centres_m, fp.bunch_link_radii * R, fp.background_behind_m)
+        return berries.take(~back) if back.any() else berries
 
     def size(self, berries: Berries, frame: Frame, depth_m: np.ndarray) -> tuple[Berries, object, list[str]]:
         """(sized berries, :class:`.sizing.SizingInfo` or None, warnings), by ``sizing.method``. A
