@@ -53,19 +53,38 @@ def test_note10_board_recovers_the_calibration(note10_board, tmp_path):
     assert (cal.color.width, cal.color.height, cal.depth.width, cal.depth.height) == (4032, 3024, 640, 480)
 
 
-def test_azure_board_focal_lengths_from_the_tof(tmp_path):
-    """Azure Kinect: the board is small in its wide view at >= 0.55 m, where the corners alone miss
-    the depth focal length; the ToF's distances bring it within 0.5 %. R wants more poses than 12
-    (the README's table)."""
-    bag = tmp_path / "azure_board.mcap"
-    truth = _simulate(bag, "azure_kinect", "checkerboard", 12, 4)["frames"][0]["calibration"]
-    cal, report = _calibrate(bag, tmp_path / "tof.yaml")
+@pytest.fixture(scope="module")
+def azure_board(tmp_path_factory):
+    """Twelve poses of the board before an Azure Kinect (NFOV), seed 4."""
+    p = tmp_path_factory.mktemp("board") / "azure_board.mcap"
+    return p, _simulate(p, "azure_kinect", "checkerboard", 12, 4)["frames"][0]["calibration"]
+
+
+def test_azure_board_focal_lengths_from_the_tof(azure_board, tmp_path):
+    """Azure Kinect, intrinsics fitted: the board is small in its wide view at >= 0.55 m, where the
+    corners alone miss the depth focal length; the ToF's distances bring it within 0.5 %. R wants
+    more poses than 12 (the README's table)."""
+    bag, truth = azure_board
+    cal, report = _calibrate(bag, tmp_path / "tof.yaml", "--intrinsics", "fit")
     err = _errors(cal, truth)
     assert err["f_pct"] < 0.5 and err["T_mm"] < 1.5 and err["R_deg"] < 1.0, err
     assert cal.depth.model == "rational_polynomial" and cal.color.model == "plumb_bob"
-    plain, rep_plain = _calibrate(bag, tmp_path / "corners.yaml", "--no-tof")
+    assert len(cal.depth.D) == 8 and len(cal.color.D) == 5 and cal.color.D[4] == 0.0   # the models' own, k3 fixed
+    assert report["intrinsics"] == "fitted"
+    plain, rep_plain = _calibrate(bag, tmp_path / "corners.yaml", "--intrinsics", "fit", "--no-tof")
     assert rep_plain["depth_refined_with_tof"] is False
     assert _errors(plain, truth)["f_pct"] > 2 * err["f_pct"]
+
+
+def test_azure_board_with_the_factory_intrinsics(azure_board, tmp_path):
+    """Azure Kinect, by default: the driver's CameraInfo (the device's factory calibration) is kept,
+    and the board gives R and T, within the issue's bars from the same 12 poses."""
+    bag, truth = azure_board
+    cal, report = _calibrate(bag, tmp_path / "bag.yaml")
+    err = _errors(cal, truth)
+    assert report["intrinsics"] == "given" and err["f_pct"] < 1e-6
+    assert err["T_mm"] < 1.0 and err["R_deg"] < 0.2, err
+    assert abs(report["tof_over_board_distance"] - 1) < 0.01    # the ToF agrees with the poses
 
 
 def test_refusals_name_the_reason(note10_board, tmp_path, caplog):

@@ -41,6 +41,11 @@ def add_arguments(p):
     p.add_argument("--no-tof", action="store_true",
                    help="calibrate the depth camera from the board's corners alone (the paper's way), without the "
                         "ToF's own distances to the board")
+    p.add_argument("--intrinsics", choices=("fit", "bag"), default=None,
+                   help="fit: both cameras' intrinsics from the board; bag: keep the bag's CameraInfo (a device's "
+                        "factory calibration) and take only R and T from the board. Default: bag for an Azure "
+                        "Kinect bag (a board that covers the middle of its wide view cannot calibrate the edges "
+                        "of its lens), fit otherwise")
     p.add_argument("--max-frames", type=int, default=0, metavar="N", help="use at most N captures (0: all)")
     p.add_argument("--depth-size", default="640x480", metavar="WxH",
                    help="capture folder only: the DEPTH16 image size (default 640x480)")
@@ -79,10 +84,22 @@ def run(args) -> int:
         profile, color_size, depth_size, views = _bag_views(src, board, args.max_frames, log)
     cm = args.color_model
     dm = args.depth_model or ("rational_polynomial" if profile == "azure_kinect" else "plumb_bob")
-    log.info("%s: %d captures, board %dx%d squares of %.1f mm; colour %dx%d (%s), depth %dx%d (%s)", src, len(views),
-             cols, rows, args.square_mm, *color_size, cm, *depth_size, dm)
+    mode = args.intrinsics or ("bag" if profile == "azure_kinect" and not src.is_dir() or
+                               profile == "azure_kinect" and (src / "metadata.yaml").exists() else "fit")
+    known = None
+    if mode == "bag":
+        if src.is_dir() and not (src / "metadata.yaml").exists() and not list(src.glob("*.mcap")):
+            raise ParameterError("intrinsics", "bag", "fit for a phone capture folder (it carries no CameraInfo)")
+        from ..bag.reader import FrameReader
+
+        bag_cal = FrameReader(src).calibration    # CalibrationError naming what is missing
+        known = (bag_cal.color, bag_cal.depth)
+        cm, dm = bag_cal.color.model, bag_cal.depth.model
+    log.info("%s: %d captures, board %dx%d squares of %.1f mm; colour %dx%d (%s), depth %dx%d (%s); intrinsics %s",
+             src, len(views), cols, rows, args.square_mm, *color_size, cm, *depth_size, dm,
+             "from the bag's CameraInfo (only R and T from the board)" if known else "fitted to the board")
     res = calibrate(views, board, color_size, depth_size, color_model=cm, depth_model=dm,
-                    min_poses=args.min_poses, use_tof=not args.no_tof, log=log.info)
+                    min_poses=args.min_poses, use_tof=not args.no_tof, log=log.info, intrinsics=known)
     r = res.report
     log.info("%d poses: reprojection rms %.3f px colour, %.3f px depth, %.3f px stereo", r["poses"],
              r["color_rms_px"], r["depth_rms_px"], r["stereo_rms_px"])

@@ -161,6 +161,11 @@ def _model_flags(model: str) -> int:
     return cv2.CALIB_RATIONAL_MODEL if model == "rational_polynomial" else cv2.CALIB_FIX_K3
 
 
+#: the coefficients each model has (OpenCV order), and those :func:`_model_flags` lets vary
+N_COEFFS = {"plumb_bob": 5, "rational_polynomial": 8}
+FREE_COEFFS = {"plumb_bob": (0, 1, 2, 3), "rational_polynomial": tuple(range(8))}
+
+
 def make_view(index: int, stamp_ns: int, color_full: np.ndarray, color_reduced: np.ndarray, scale: float,
               depth_m: np.ndarray, confidence: np.ndarray | None, ir: np.ndarray | None, board: Board) -> View:
     """One capture's View: the board searched in the colour image at 1/``scale`` (``color_reduced``)
@@ -185,7 +190,8 @@ def _calibrate_one(obj, uvs, size, model: str):
     for u, r, t in zip(uvs, rv, tv):
         p, _ = cv2.projectPoints(obj, r, t, K, D)
         errs.append(float(np.sqrt(np.mean(np.sum((p.reshape(-1, 2) - u) ** 2, 1)))))
-    return float(rms), K, D.ravel(), rv, tv, np.array(errs)
+    # OpenCV may hand back 14 coefficients (thin prism and tilt at zero): the model has its own count
+    return float(rms), K, D.ravel()[:N_COEFFS[model]].copy(), rv, tv, np.array(errs)
 
 
 def _tof_scaled_depth(obj, uvs, size, model: str, K, D, rvecs, tvecs, pairs, board, iterations: int = 6):
@@ -210,27 +216,31 @@ def _tof_scaled_depth(obj, uvs, size, model: str, K, D, rvecs, tvecs, pairs, boa
         rms, K, D, rvecs, tvecs = cv2.calibrateCamera([obj] * len(uvs), [u.astype(np.float32) for u in uvs], size,
                                                       K, D, flags=flags, criteria=_CRITERIA)
         ratio = _tof_ratio(pairs, rvecs, tvecs, board)
-    return rms, K, np.ravel(D), rvecs, tvecs
+    return rms, K, np.ravel(D)[:N_COEFFS[model]].copy(), rvecs, tvecs
 
 
-def _anchored_colour(Xd: list[np.ndarray], uvs: list[np.ndarray], Kc, Dc, R, T):
+def _anchored_colour(Xd: list[np.ndarray], uvs: list[np.ndarray], Kc, Dc, R, T, model: str = "plumb_bob"):
     """The colour camera's intrinsics, distortion and R, T refined together against the board's
     corners placed by the depth camera (its poses fixed: the ToF camera's metric view of the board).
 
     A small board far from the colour camera hardly tells its focal length from its distance; the
     depth camera's poses give the distance, so the board's size in the colour image gives the focal
-    length. Returns (K, D, R, T, rms px, per-view rms px)."""
+    length. The distortion coefficients that the model's own calibration keeps fixed stay so
+    (:data:`FREE_COEFFS`). Returns (K, D, R, T, rms px, per-view rms px)."""
     from scipy.optimize import least_squares
 
     X = np.concatenate(Xd).astype(np.float64)
     uv = np.concatenate(uvs).astype(np.float64)
-    nd = len(Dc)
-    x0 = np.concatenate([[Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2]], np.ravel(Dc), cv2.Rodrigues(R)[0].ravel(),
+    D0 = np.ravel(Dc).astype(np.float64)
+    free = [i for i in FREE_COEFFS[model] if i < len(D0)]
+    nd = len(free)
+    x0 = np.concatenate([[Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2]], D0[free], cv2.Rodrigues(R)[0].ravel(),
                          np.ravel(T)])
 
     def unpack(x):
-        return (np.array([[x[0], 0, x[2]], [0, x[1], x[3]], [0, 0, 1]]), x[4:4 + nd], x[4 + nd:7 + nd],
-                x[7 + nd:10 + nd])
+        D = D0.copy()
+        D[free] = x[4:4 + nd]
+        return (np.array([[x[0], 0, x[2]], [0, x[1], x[3]], [0, 0, 1]]), D, x[4 + nd:7 + nd], x[7 + nd:10 + nd])
 
     def residual(x):
         K, D, r, t = unpack(x)
@@ -274,12 +284,37 @@ class Result:
     report: dict
 
 
+def _posed(obj, uvs, cam: CameraModel):
+    """Each view's board pose for a camera whose intrinsics are known: (rms, K, D, rvecs, tvecs,
+    per-view rms), as :func:`_calibrate_one` returns them."""
+    rv, tv, errs = [], [], []
+    for u in uvs:
+        ok, r, t = cv2.solvePnP(obj, u.astype(np.float64), cam.K, cam.D, flags=cv2.SOLVEPNP_ITERATIVE)
+        p, _ = cv2.projectPoints(obj, r, t, cam.K, cam.D)
+        rv.append(r)
+        tv.append(t)
+        errs.append(float(np.sqrt(np.mean(np.sum((p.reshape(-1, 2) - u) ** 2, 1)))))
+    e = np.array(errs)
+    return float(np.sqrt(np.mean(e ** 2))), cam.K.copy(), cam.D.copy(), rv, tv, e    # (OpenCV writes into them)
+
+
 def calibrate(views: list[View], board: Board, color_size: tuple[int, int], depth_size: tuple[int, int], *,
               color_model: str = "plumb_bob", depth_model: str = "plumb_bob", min_poses: int = 6,
-              outlier_factor: float = 3.0, use_tof: bool = True, log=None) -> Result:
+              outlier_factor: float = 3.0, use_tof: bool = True, log=None,
+              intrinsics: tuple[CameraModel, CameraModel] | None = None) -> Result:
     """Intrinsics of each camera, then R and T, from the views' corners. ``*_size``: (width, height).
+    ``intrinsics`` (colour, depth): cameras whose intrinsics are known (a device's factory
+    calibration, as the Azure Kinect's driver publishes it): kept, and only R and T come from the
+    board (the models' names then come from them).
 
     Raises CalibrationError when fewer than ``min_poses`` views show the board to both cameras."""
+    if intrinsics is not None:
+        color_model, depth_model = intrinsics[0].model, intrinsics[1].model
+        if (intrinsics[0].width, intrinsics[0].height) != tuple(color_size) or \
+                (intrinsics[1].width, intrinsics[1].height) != tuple(depth_size):
+            raise CalibrationError(f"the known intrinsics are for {intrinsics[0].width}x{intrinsics[0].height} "
+                                   f"colour and {intrinsics[1].width}x{intrinsics[1].height} depth images, the "
+                                   f"captures are {color_size[0]}x{color_size[1]} and {depth_size[0]}x{depth_size[1]}")
     for m in (color_model, depth_model):
         if m not in MODELS:
             raise CalibrationError(f"distortion model {m!r}: one of {', '.join(MODELS)}")
@@ -298,8 +333,12 @@ def calibrate(views: list[View], board: Board, color_size: tuple[int, int], dept
     for attempt in range(2):
         cu = [v.color_uv for v in pairs]
         du = [v.depth_uv for v in pairs]
-        rms_c, Kc, Dc, rvc, tvc, err_c = _calibrate_one(obj, cu, color_size, color_model)
-        rms_d, Kd, Dd, rvd, tvd, err_d = _calibrate_one(obj, du, depth_size, depth_model)
+        if intrinsics is None:
+            rms_c, Kc, Dc, rvc, tvc, err_c = _calibrate_one(obj, cu, color_size, color_model)
+            rms_d, Kd, Dd, rvd, tvd, err_d = _calibrate_one(obj, du, depth_size, depth_model)
+        else:
+            rms_c, Kc, Dc, rvc, tvc, err_c = _posed(obj, cu, intrinsics[0])
+            rms_d, Kd, Dd, rvd, tvd, err_d = _posed(obj, du, intrinsics[1])
         # the 180-degree ambiguity: a depth view numbered from the other end poses the board turned
         turned = 0
         for k, v in enumerate(pairs):
@@ -310,7 +349,8 @@ def calibrate(views: list[View], board: Board, color_size: tuple[int, int], dept
         if turned:
             say(f"{turned} depth view(s) numbered the board from the other end: turned")
             du = [v.depth_uv for v in pairs]
-            rms_d, Kd, Dd, rvd, tvd, err_d = _calibrate_one(obj, du, depth_size, depth_model)
+            rms_d, Kd, Dd, rvd, tvd, err_d = (_calibrate_one(obj, du, depth_size, depth_model) if intrinsics is None
+                                              else _posed(obj, du, intrinsics[1]))
         # physical check: the board's distance from its corners and size against the ToF's reading
         ratio_corners = _tof_ratio(pairs, rvd, tvd, board)
         tof_used = False
@@ -319,7 +359,7 @@ def calibrate(views: list[View], board: Board, color_size: tuple[int, int], dept
             say(f"the ToF reads the board {100 * abs(ratio_corners - 1):.1f} % {far} than its corners and square "
                 f"size say (more than {100 * TOF_GUARD:.0f} %): the depth camera is calibrated from the corners "
                 f"alone; check the square size")
-        elif use_tof and ratio_corners is not None:
+        elif use_tof and ratio_corners is not None and intrinsics is None:
             fx0 = Kd[0, 0]
             rms_t, Kd, Dd, rvd, tvd = _tof_scaled_depth(obj, du, depth_size, depth_model, Kd, Dd, rvd, tvd, pairs,
                                                          board)
@@ -333,7 +373,12 @@ def calibrate(views: list[View], board: Board, color_size: tuple[int, int], dept
             [obj] * len(pairs), [u.astype(np.float32) for u in du], [u.astype(np.float32) for u in cu],
             Kd, Dd, Kc, Dc, depth_size, flags=cv2.CALIB_FIX_INTRINSIC | rational, criteria=_CRITERIA)
         Xd = [obj @ cv2.Rodrigues(rvd[k])[0].T + tvd[k].reshape(3) for k in range(len(pairs))]
-        Kc, Dc, R, T, rms_s, err_s = _anchored_colour(Xd, cu, Kc, Dc, R, T.reshape(3))
+        if intrinsics is None:
+            Kc, Dc, R, T, rms_s, err_s = _anchored_colour(Xd, cu, Kc, Dc, R, T.reshape(3), color_model)
+        else:   # the stereo fit with both cameras' intrinsics fixed is the whole answer
+            rms_s = rms_fixed
+            err_s = np.array([float(np.sqrt(np.mean(np.sum((cv2.projectPoints(x, cv2.Rodrigues(R)[0], T, Kc, Dc)[0]
+                                                             .reshape(-1, 2) - u) ** 2, 1)))) for x, u in zip(Xd, cu)])
         if attempt == 1:
             break
         score = np.maximum(err_c / max(np.median(err_c), 1e-9), err_d / max(np.median(err_d), 1e-9))
@@ -359,5 +404,5 @@ def calibrate(views: list[View], board: Board, color_size: tuple[int, int], dept
               "board": {"squares": [board.cols, board.rows], "square_m": board.square_m},
               "tof_over_board_distance": None if ratio_corners is None else round(ratio_corners, 4),
               "tof_over_board_distance_after": None if ratio_after is None else round(ratio_after, 4),
-              "depth_refined_with_tof": tof_used}
+              "depth_refined_with_tof": tof_used, "intrinsics": "fitted" if intrinsics is None else "given"}
     return Result(cal, report)
