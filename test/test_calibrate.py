@@ -139,6 +139,10 @@ def test_phone_folder_calibrate_import_process_geojson(note10_board, tmp_path, c
     assert "IMG_20210930_160000000" in caplog.text and report["poses"] == 6     # the bad capture named, skipped
     err = _errors(cal, truth["frames"][0]["calibration"])
     assert err["T_mm"] < 1.0 and err["R_deg"] < 0.2 and err["f_pct"] < 0.5, err
+    assert report["intrinsics"] == "fitted"
+    # a phone folder has no CameraInfo to keep
+    assert main(["calibrate", str(tmp_path / "board_captures"), "-o", str(tmp_path / "x.yaml"),
+                 "--intrinsics", "bag"]) == 2
 
     field = tmp_path / "field.mcap"
     _simulate(field, "note10", "field", 2, 3)              # seed 3: the same phone as the board bag

@@ -77,19 +77,19 @@ def run(args) -> int:
         raise ParameterError("min_poses", args.min_poses, "an integer >= 3")
     board = Board(cols, rows, args.square_mm / 1000.0)
     src = Path(args.input)
-    if src.is_dir() and not (src / "metadata.yaml").exists() and not list(src.glob("*.mcap")):
+    folder = src.is_dir() and not (src / "metadata.yaml").exists() and not list(src.glob("*.mcap"))
+    if folder and args.intrinsics == "bag":
+        raise ParameterError("intrinsics", "bag", "fit for a phone capture folder (it carries no CameraInfo)")
+    if folder:
         profile, color_size, depth_size, views = _folder_views(src, board, _size(args.depth_size, "depth_size"),
                                                                args.max_frames, log)
     else:
         profile, color_size, depth_size, views = _bag_views(src, board, args.max_frames, log)
     cm = args.color_model
     dm = args.depth_model or ("rational_polynomial" if profile == "azure_kinect" else "plumb_bob")
-    mode = args.intrinsics or ("bag" if profile == "azure_kinect" and not src.is_dir() or
-                               profile == "azure_kinect" and (src / "metadata.yaml").exists() else "fit")
+    mode = args.intrinsics or ("bag" if profile == "azure_kinect" and not folder else "fit")
     known = None
     if mode == "bag":
-        if src.is_dir() and not (src / "metadata.yaml").exists() and not list(src.glob("*.mcap")):
-            raise ParameterError("intrinsics", "bag", "fit for a phone capture folder (it carries no CameraInfo)")
         from ..bag.reader import FrameReader
 
         bag_cal = FrameReader(src).calibration    # CalibrationError naming what is missing
