@@ -242,7 +242,8 @@ class FrameReader:
     None), ``ir`` (azure: uint16), ``color_compressed`` + ``color_format`` or ``color``
     (BGR), ``color_stamp_ns``, frame ids, ``profile``, ``source`` (bag path) and
     ``extras`` (``depth_encoding``, ``color_encoding``, nearest ``fix`` / ``imu`` within
-    1 s as dicts, when the bag has them).
+    1 s as dicts, when the bag has them; ``depth_to_rgb``, the Azure driver's own registered
+    depth of the capture, float32 metres at the colour size, when the bag carries that topic).
     """
 
     def __init__(self, path, *, params: IngestParams = IngestParams(), calibration=None):
