@@ -294,6 +294,8 @@ def background_bunches(centres: np.ndarray, link_m: float, behind_m: float) -> n
     graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])) if len(pairs) else ([], ([], [])),
                        shape=(n, n))
     k, label = connected_components(graph, directed=False)
-    z = np.array([np.median(centres[label == c, 2]) for c in range(k)])
+    from scipy.ndimage import median
+
+    z = np.asarray(median(centres[:, 2], label, np.arange(k)), float)     # each bunch's median depth
     largest = int(np.argmax(np.bincount(label, minlength=k)))
     return z[label] > z[largest] + behind_m

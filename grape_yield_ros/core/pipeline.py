@@ -186,7 +186,9 @@ class Pipeline:
                 smoothed_m: np.ndarray | None = None) -> Berries:
         """The frame's berries before sizing, by ``detector``: YOLO boxes snapped to the depth and
         merged where they converged (``yolo``), those and the depth berries as one set (``fused``),
-        or the depth berries (``peaks``; also ``fused`` where ``det`` is None: no colour to see).
+        or the depth berries (``peaks``; also ``fused`` where ``det`` is None: no colour to see);
+        then, whatever the detector, the berries of bunches further back are dropped
+        (:func:`.fusion.background_bunches`).
         ``depth_m``: the filtered depth; ``smoothed_m``: its ``peaks.smooth_px`` mean (made here
         when not given)."""
         R = self.prior_radius_m
