@@ -289,7 +289,7 @@ def _posed(obj, uvs, cam: CameraModel):
     per-view rms), as :func:`_calibrate_one` returns them."""
     rv, tv, errs = [], [], []
     for u in uvs:
-        ok, r, t = cv2.solvePnP(obj, u.astype(np.float64), cam.K, cam.D, flags=cv2.SOLVEPNP_ITERATIVE)
+        _, r, t = cv2.solvePnP(obj, u.astype(np.float64), cam.K, cam.D, flags=cv2.SOLVEPNP_ITERATIVE)
         p, _ = cv2.projectPoints(obj, r, t, cam.K, cam.D)
         rv.append(r)
         tv.append(t)
@@ -357,8 +357,9 @@ def calibrate(views: list[View], board: Board, color_size: tuple[int, int], dept
         if use_tof and ratio_corners is not None and abs(ratio_corners - 1) > TOF_GUARD:
             far = "farther" if ratio_corners > 1 else "nearer"
             say(f"the ToF reads the board {100 * abs(ratio_corners - 1):.1f} % {far} than its corners and square "
-                f"size say (more than {100 * TOF_GUARD:.0f} %): the depth camera is calibrated from the corners "
-                f"alone; check the square size")
+                f"size say (more than {100 * TOF_GUARD:.0f} %): "
+                + ("the depth camera is calibrated from the corners alone; " if intrinsics is None else "")
+                + "check the square size")
         elif use_tof and ratio_corners is not None and intrinsics is None:
             fx0 = Kd[0, 0]
             rms_t, Kd, Dd, rvd, tvd = _tof_scaled_depth(obj, du, depth_size, depth_model, Kd, Dd, rvd, tvd, pairs,
