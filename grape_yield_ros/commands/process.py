@@ -144,19 +144,15 @@ def run(args) -> int:
 
 
 def _driver_summary(checks: list[dict], log) -> dict:
-    """summary.json's ``driver_registration``: how the calibration in use compares with the
-    driver's own registration over the frames that carried one; a warning where it disagrees."""
-    import statistics
+    """summary.json's ``driver_registration`` (:meth:`Registration.summarise_agreement`); a warning
+    where the calibration in use disagrees with the driver's own registration."""
+    from ..core.registration import Registration
 
-    shares = [c["in_front_share"] for c in checks if c["in_front_share"] is not None]
-    bad = sum(1 for c in checks if c["agrees"] is False)
-    out = {"frames": len(checks), "frames_disagreeing": bad,
-           "in_front_share_median": round(statistics.median(shares), 4) if shares else None,
-           "calibration": "no pixels compared" if not shares else "disagrees" if bad else "agrees"}
-    if bad:
+    out = Registration.summarise_agreement(checks)
+    if out["frames_disagreeing"]:
         log.warning("the calibration in use disagrees with the driver's depth_to_rgb in %d of %d frames (median "
                     "%.1f %% of the pixels land in front of the driver's surface; 0 where both agree): check "
-                    "--calibration or the bag's camera_info and /tf_static", bad, len(checks),
+                    "--calibration or the bag's camera_info and /tf_static", out["frames_disagreeing"], len(checks),
                     100 * out["in_front_share_median"])
     return out
 

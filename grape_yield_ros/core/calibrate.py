@@ -183,15 +183,18 @@ def make_view(index: int, stamp_ns: int, color_full: np.ndarray, color_reduced: 
     return v
 
 
+def _view_rms(X, uv, rvec, tvec, K, D) -> float:
+    """RMS reprojection error (px) of points ``X`` posed by ``rvec``, ``tvec`` against ``uv``."""
+    p, _ = cv2.projectPoints(X, rvec, tvec, K, D)
+    return float(np.sqrt(np.mean(np.sum((p.reshape(-1, 2) - uv) ** 2, 1))))
+
+
 def _calibrate_one(obj, uvs, size, model: str):
     rms, K, D, rv, tv = cv2.calibrateCamera([obj] * len(uvs), [u.astype(np.float32) for u in uvs], size,
                                             None, None, flags=_model_flags(model), criteria=_CRITERIA)
-    errs = []
-    for u, r, t in zip(uvs, rv, tv):
-        p, _ = cv2.projectPoints(obj, r, t, K, D)
-        errs.append(float(np.sqrt(np.mean(np.sum((p.reshape(-1, 2) - u) ** 2, 1)))))
+    errs = np.array([_view_rms(obj, u, r, t, K, D) for u, r, t in zip(uvs, rv, tv)])
     # OpenCV may hand back 14 coefficients (thin prism and tilt at zero): the model has its own count
-    return float(rms), K, D.ravel()[:N_COEFFS[model]].copy(), rv, tv, np.array(errs)
+    return float(rms), K, D.ravel()[:N_COEFFS[model]].copy(), rv, tv, errs
 
 
 def _tof_scaled_depth(obj, uvs, size, model: str, K, D, rvecs, tvecs, pairs, board, iterations: int = 6):
@@ -290,10 +293,9 @@ def _posed(obj, uvs, cam: CameraModel):
     rv, tv, errs = [], [], []
     for u in uvs:
         _, r, t = cv2.solvePnP(obj, u.astype(np.float64), cam.K, cam.D, flags=cv2.SOLVEPNP_ITERATIVE)
-        p, _ = cv2.projectPoints(obj, r, t, cam.K, cam.D)
         rv.append(r)
         tv.append(t)
-        errs.append(float(np.sqrt(np.mean(np.sum((p.reshape(-1, 2) - u) ** 2, 1)))))
+        errs.append(_view_rms(obj, u, r, t, cam.K, cam.D))
     e = np.array(errs)
     return float(np.sqrt(np.mean(e ** 2))), cam.K.copy(), cam.D.copy(), rv, tv, e    # (OpenCV writes into them)
 
@@ -378,8 +380,7 @@ def calibrate(views: list[View], board: Board, color_size: tuple[int, int], dept
             Kc, Dc, R, T, rms_s, err_s = _anchored_colour(Xd, cu, Kc, Dc, R, T.reshape(3), color_model)
         else:   # the stereo fit with both cameras' intrinsics fixed is the whole answer
             rms_s = rms_fixed
-            err_s = np.array([float(np.sqrt(np.mean(np.sum((cv2.projectPoints(x, cv2.Rodrigues(R)[0], T, Kc, Dc)[0]
-                                                             .reshape(-1, 2) - u) ** 2, 1)))) for x, u in zip(Xd, cu)])
+            err_s = np.array([_view_rms(x, u, cv2.Rodrigues(R)[0], T, Kc, Dc) for x, u in zip(Xd, cu)])
         if attempt == 1:
             break
         score = np.maximum(err_c / max(np.median(err_c), 1e-9), err_d / max(np.median(err_d), 1e-9))

@@ -700,6 +700,17 @@ class Registration:
                 "behind_share": round(float(np.mean(diff > tol)), 4),
                 "median_abs_mm": round(float(np.median(np.abs(diff))) * 1e3, 2)}
 
+    @staticmethod
+    def summarise_agreement(checks: list[dict]) -> dict:
+        """A run's :meth:`agreement` results (each with ``agrees``, as
+        :meth:`~grape_yield_ros.core.pipeline.Pipeline.driver_check` gives them) in one: frames,
+        frames disagreeing, the median in-front share and the verdict."""
+        shares = [c["in_front_share"] for c in checks if c["in_front_share"] is not None]
+        bad = sum(1 for c in checks if c["agrees"] is False)
+        return {"frames": len(checks), "frames_disagreeing": bad,
+                "in_front_share_median": round(float(np.median(shares)), 4) if shares else None,
+                "calibration": "no pixels compared" if not shares else "disagrees" if bad else "agrees"}
+
     def color_to_depth(self, uv_color: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
         """Reverse mapping (paper s.4.4): colour pixels -> nearest registered depth pixel.
 

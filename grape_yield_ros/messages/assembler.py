@@ -179,6 +179,10 @@ def decode_ir(msg) -> np.ndarray:
     return np.array(a, copy=True)
 
 
+#: how each aux image kind is decoded
+_AUX_DECODERS = {"confidence": decode_confidence, "ir": decode_ir, "depth_to_rgb": decode_depth}
+
+
 class FrameAssembler:
     """Turns one profile's messages into Frames: ``push(topic, msg, recv_ns)`` -> new Frames.
 
@@ -308,7 +312,7 @@ class FrameAssembler:
                 return self._emit(self.pairer.push("b", stamp, msg))
             if kind in self.aux:
                 self.aux_watermark[kind] = max(stamp, self.aux_watermark.get(kind, stamp))
-                arr = {"confidence": decode_confidence, "ir": decode_ir, "depth_to_rgb": decode_depth}[kind](msg)
+                arr = _AUX_DECODERS[kind](msg)
                 bisect.insort(self.aux[kind], (stamp, id(arr), arr))
                 if len(self.aux[kind]) > 64:  # never grows beyond a small window
                     del self.aux[kind][0]

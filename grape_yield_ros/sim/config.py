@@ -35,6 +35,21 @@ DEPTH_MODES = ("NFOV_UNBINNED", "WFOV_2X2BINNED")
 NFOV_OFFSET_PX = (192.0, 188.0)
 #: WFOV: half the field of view, degrees (pixels beyond it see nothing)
 WFOV_HALF_ANGLE_DEG = 60.0
+#: where each sensor works, (profile, depth mode) -> (field/vine scene depth range m, turntable
+#: distance m, checkerboard range m): the Azure Kinect's NFOV mode sees nothing nearer than 0.5 m,
+#: its WFOV binned mode reaches 0.25 m at half the pixels per degree, so the rover drives about
+#: twice as near
+WORKING_RANGES = {
+    ("note10", "NFOV_UNBINNED"): ((0.15, 0.40), 0.200, (0.25, 0.45)),
+    ("azure_kinect", "NFOV_UNBINNED"): ((0.50, 0.75), 0.550, (0.55, 0.90)),
+    ("azure_kinect", "WFOV_2X2BINNED"): ((0.27, 0.42), 0.320, (0.30, 0.50)),
+}
+
+
+def range_scale(profile: str, depth_mode: str = "NFOV_UNBINNED") -> float:
+    """How near a depth mode works against the profile's NFOV one: the ratio of their nearest
+    scene depths (1 for note10 and NFOV)."""
+    return WORKING_RANGES[(profile, depth_mode)][0][0] / WORKING_RANGES[(profile, "NFOV_UNBINNED")][0][0]
 SCENES = ("field", "lab", "vine", "checkerboard")
 CULTIVARS = ("chardonnay", "red")
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from ..core.types import Calibration
 from ..errors import ParameterError
-from .config import DEPTH_MODES, PROFILES, SCENES, WFOV_HALF_ANGLE_DEG, SimParams, make_calibration
+from .config import DEPTH_MODES, PROFILES, SCENES, WFOV_HALF_ANGLE_DEG, WORKING_RANGES, SimParams, make_calibration
 from .render import flat_color, make_canvas, render_color, render_depth
 from .sensor import VARIANTS, random_sensor, sensor_variant as sensor_variant_model
 from .scene import Scene, moved
@@ -108,14 +108,7 @@ class _SceneSource:
     def __init__(self, profile: str, kind: str, seed: int, cal: Calibration, p: SimParams,
                  depth_mode: str = "NFOV_UNBINNED"):
         self.profile, self.kind, self.seed, self.cal, self.p = profile, kind, seed, cal, p
-        # the Azure Kinect's NFOV mode sees nothing nearer than 0.5 m, its WFOV binned mode reaches
-        # 0.25 m at half the pixels per degree: the rover drives about twice as near
-        if profile == "note10":
-            self.depth_range, self.lab_d, self.board_range = (0.15, 0.40), 0.200, (0.25, 0.45)
-        elif depth_mode == "WFOV_2X2BINNED":
-            self.depth_range, self.lab_d, self.board_range = (0.27, 0.42), 0.320, (0.30, 0.50)
-        else:
-            self.depth_range, self.lab_d, self.board_range = (0.50, 0.75), 0.550, (0.55, 0.90)
+        self.depth_range, self.lab_d, self.board_range = WORKING_RANGES[(profile, depth_mode)]
         self._lab = None
         self._angles: list = []
         self._base = None

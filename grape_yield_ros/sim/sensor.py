@@ -45,6 +45,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .config import range_scale
+
 BIAS_SHAPES = ("gauss", "rim", "cone")
 NOISE_LAWS = ("amplitude", "range")
 SMOOTHING = ("none", "vendor")
@@ -134,22 +136,13 @@ PROFILE_VALUES: dict[tuple[str, str], dict] = {
 
 HELD_OUT = ("held_out_phone", "held_out_aged_translucent")
 
-#: the Azure Kinect's WFOV binned mode works at about this share of NFOV's ranges (0.25 against
-#: 0.5 m nearest): its saturation ranges scale with it
-WFOV_RANGE_SCALE = 0.54
-
-
-def _range_scale(profile: str, depth_mode: str) -> float:
-    return WFOV_RANGE_SCALE if profile == "azure_kinect" and depth_mode == "WFOV_2X2BINNED" else 1.0
-
-
 def sensor_variant(name: str, profile: str, depth_mode: str = "NFOV_UNBINNED") -> SensorModel:
     """The named variant for ``profile`` (``ValueError`` naming the known ones otherwise)."""
     if name not in VARIANTS:
         raise ValueError(f"unknown sensor variant {name!r}; known: {', '.join(VARIANTS)}")
     kw = {**VARIANTS[name], **PROFILE_VALUES.get((name, profile), {})}
-    if "saturation_m" in kw:
-        kw["saturation_m"] *= _range_scale(profile, depth_mode)
+    if "saturation_m" in kw:   # set for NFOV's working range: the mode's own scales with it
+        kw["saturation_m"] *= range_scale(profile, depth_mode)
     return SensorModel(name=name, **kw)
 
 
@@ -167,7 +160,7 @@ def random_sensor(rng: np.random.Generator, profile: str, depth_mode: str = "NFO
     R = RANDOM_RANGES
     u = lambda k: float(rng.uniform(*R[k]))  # noqa: E731
     c = lambda k: R[k][int(rng.integers(len(R[k])))]  # noqa: E731
-    near = np.multiply({"note10": (0.17, 0.25), "azure_kinect": (0.52, 0.6)}[profile], _range_scale(profile, depth_mode))
+    near = np.multiply({"note10": (0.17, 0.25), "azure_kinect": (0.52, 0.6)}[profile], range_scale(profile, depth_mode))
     return SensorModel(
         name="random", noise_ref_mm=u("noise_ref_mm"), noise_law=c("noise_law"),
         noise_corr_px=u("noise_corr_px") if rng.random() < 0.7 else 0.0, smoothing=c("smoothing"),
