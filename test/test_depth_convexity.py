@@ -356,3 +356,68 @@ def test_no_berries_looked_for_below_the_resolvable_radius():
     assert blobs >= 3
     p = PipelineParams.defaults()
     assert p.peaks.convex_min_radius_px == 4.5
+
+
+def test_immerkaer_block_noise_and_correlation_ratio_match_brute_force():
+    from grape_yield_ros.core.convexity import IMMERKAER_Q1, correlation_ratio, immerkaer
+
+    d = _holey_map(2, (45, 67))                 # not whole 8 px blocks
+    Hs, Ws = d.shape
+    k = np.array([1.0, -2.0, 1.0])
+
+    def op(s):
+        out = np.full(d.shape, np.nan)
+        for y in range(s, Hs - s):
+            for x in range(s, Ws - s):
+                out[y, x] = abs(k @ d[y - s:y + s + 1:s, x - s:x + s + 1:s].astype(np.float64) @ k)
+        return out
+
+    for s in (1, 3):
+        r, full = immerkaer(d, s)
+        ref = op(s)
+        assert np.array_equal(full, np.isfinite(ref))
+        np.testing.assert_allclose(r[full], ref[full], rtol=1e-4, atol=1e-8)
+    ref = op(1)
+    q = np.full((6, 9), np.nan)
+    for by in range(6):
+        for bx in range(9):
+            v = np.sort(ref[8 * by:8 * by + 8, 8 * bx:8 * bx + 8].ravel())
+            v = v[np.isfinite(v)]
+            if v.size >= 8:
+                q[by, bx] = v[v.size // 4] / IMMERKAER_Q1
+    got = block_noise(d)
+    for by in range(6):
+        for bx in range(9):
+            nb = q[max(0, by - 1):by + 2, max(0, bx - 1):bx + 2]
+            want = np.median(nb[np.isfinite(nb)]) if np.isfinite(nb).any() else 0.0
+            np.testing.assert_allclose(got[8 * by:8 * by + 8, 8 * bx:8 * bx + 8], want, rtol=1e-4, atol=1e-9)
+    r3 = op(3)
+    a1, a3 = ref[3::3, 3::3].ravel(), r3[3::3, 3::3].ravel()
+    sel = np.isfinite(a1) & np.isfinite(a3)
+    h = int(sel.sum()) // 2
+    want = np.mean(np.sort(a3[sel])[:h]) / np.mean(np.sort(a1[sel])[:h])
+    assert correlation_ratio(d, min_samples=1) == pytest.approx(want, rel=1e-4)
+    assert np.isnan(correlation_ratio(d, min_samples=int(sel.sum()) + 1))
+
+
+def test_occluded_fraction_matches_a_ray_cast_count():
+    from grape_yield_ros.core.convexity import _occluded_fraction
+
+    # a sphere behind a leaf that covers its left half, and one in the open, off the axis
+    c1, c2 = (0.0, 0.0, 0.30), (0.05, 0.03, 0.32)
+    d = spheres(plane(0.40), [c1, c2], [R, R])
+    leaf = np.zeros((H, W), bool)
+    leaf[:, :int(CX)] = True
+    leaf &= np.hypot(*np.mgrid[0:H, 0:W][::-1] - np.array([CX, CY])[:, None, None]) < 40
+    d = np.where(leaf, np.float32(0.28), d).astype(np.float32)
+    got = _occluded_fraction(d, np.array([c1, c2]), R, F, F, CX, CY, 0.5 * R, np.zeros((2, 1, 1), np.float32), False)
+    xn, yn = rays()
+    for c, g in zip((c1, c2), got):
+        u0, v0 = F * c[0] / c[2] + CX, F * c[1] / c[2] + CY
+        disk = np.hypot(*(np.mgrid[0:H, 0:W][::-1] - np.array([u0, v0])[:, None, None])) <= 0.9 * R * F / c[2]
+        front = spheres(np.full((H, W), np.inf), [c], [R])
+        near = np.isfinite(front) & (d < front - 0.5 * R)
+        near[1:-1, 1:-1] &= near[:-2, 1:-1] & near[2:, 1:-1] & near[1:-1, :-2] & near[1:-1, 2:]
+        hit = disk & np.isfinite(front)
+        assert g == pytest.approx((near & hit).sum() / hit.sum(), abs=0.01)
+    assert 0.35 < got[0] < 0.5 and got[1] == 0.0              # the left half, less its edge column

@@ -111,3 +111,37 @@ def test_white_noise_frames_are_left_as_the_fine_scale_tests_find_them():
     a, b = _kept(_detector(), dn), _kept(_detector(convex_min_evidence=0.0), dn)
     assert len(a) >= 85
     assert np.array_equal(a.u, b.u) and np.array_equal(a.v, b.v)
+
+
+def test_sphere_fit_matches_least_squares():
+    rng = np.random.default_rng(3)
+    z = spheres(np.full((H, W), np.inf), [(0.0, 0.0, 0.3)], [R])
+    d = np.where(np.isfinite(z), z, plane(0.33)) + rng.normal(0, 0.0005, (H, W))
+    d = d.astype(np.float32)
+    u0, v0, zc, r = CX + 0.3, CY - 0.2, 0.3, R * F / 0.3 * 1.1
+    got = sphere_fits(d, np.array([u0]), np.array([v0]), np.array([zc]), np.array([r]), R, 0.5 * R, 1.0 * R,
+                      np.array([2]))[0]
+    rows, ys = [], []
+    n_disk = 0
+    for jy in range(-int(r / 2 + 1), int(r / 2 + 1) + 1):
+        for jx in range(-int(r / 2 + 1), int(r / 2 + 1) + 1):
+            x, y = int(np.floor(u0 + 0.5)) + 2 * jx, int(np.floor(v0 + 0.5)) + 2 * jy
+            dx, dy = (x - u0) / r, (y - v0) / r
+            rho2 = dx * dx + dy * dy
+            if rho2 >= 1:
+                continue
+            n_disk += 1
+            zz = float(d[y, x])
+            if zz < zc - R - 0.5 * R or zz > zc + R:
+                continue
+            h = R * (1 - np.sqrt(1 - rho2))
+            hr = h / rho2 if rho2 > 0 else 0.5 * R
+            rows.append([1, dx, dy, h, hr * (dx * dx - dy * dy), hr * 2 * dx * dy])
+            ys.append(zz - zc)
+    A, y = np.array(rows), np.array(ys)
+    coef = np.linalg.lstsq(A, y, rcond=None)[0]
+    sd = np.sqrt(np.diag(np.linalg.inv(A.T @ A)))
+    np.testing.assert_allclose(got[:3], coef[3:] / sd[3:], rtol=1e-6)
+    assert got[3] == pytest.approx(len(ys) / n_disk)
+    assert np.all(np.isnan(sphere_fits(d, np.array([5.0]), np.array([5.0]), np.array([zc]), np.array([r]), R,
+                                       0.5 * R, 1.0 * R, np.array([2]))[0]))     # outside: too few pixels

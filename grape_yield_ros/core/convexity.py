@@ -499,18 +499,26 @@ IMMERKAER_Q1 = 0.31864 * 6.0
 
 def immerkaer(img: np.ndarray, dilation: int = 1) -> tuple[np.ndarray, np.ndarray]:
     """|Immerkaer's operator| (the product of the two 1-D second differences, 3x3; zero on any
-    quadric) of a NaN-invalid float32 image, its taps ``dilation`` px apart, and where all nine
-    taps are valid."""
-    ok = img == img
-    d = int(dilation)
-    k = np.zeros(2 * d + 1, np.float32)
-    k[0], k[d], k[2 * d] = 1.0, -2.0, 1.0
-    r = np.abs(cv2.sepFilter2D(np.where(ok, img, np.float32(0.0)).astype(np.float32), -1, k, k,
-                               borderType=cv2.BORDER_CONSTANT))
-    taps = np.zeros((2 * d + 1, 2 * d + 1), np.uint8)
-    taps[::d, ::d] = 1
-    full = cv2.erode(ok.view(np.uint8), taps, borderType=cv2.BORDER_CONSTANT, borderValue=0).view(bool)
-    return r, full
+    quadric) of a NaN-invalid float32 image, its taps ``dilation`` px apart (NaN where a tap is
+    invalid or outside the image), and where all nine taps are valid."""
+    r = _immerkaer(np.ascontiguousarray(img, np.float32), int(dilation))
+    return r, r == r
+
+
+@numba.njit(cache=True, nogil=True)
+def _immerkaer(d, s):
+    """:func:`immerkaer`'s map: the row second difference, then the column one, in float32 (a NaN
+    tap makes the result NaN)."""
+    H, W = d.shape
+    t = np.full((H, W), np.nan, np.float32)
+    for y in range(H):
+        for x in range(s, W - s):
+            t[y, x] = d[y, x - s] - np.float32(2.0) * d[y, x] + d[y, x + s]
+    r = np.full((H, W), np.nan, np.float32)
+    for y in range(s, H - s):
+        for x in range(s, W - s):
+            r[y, x] = abs(t[y - s, x] - np.float32(2.0) * t[y, x] + t[y + s, x])
+    return r
 
 
 def correlation_ratio(depth_m: np.ndarray, stride: int = 3, dilation: int = 3, min_samples: int = 200) -> float:
@@ -526,17 +534,44 @@ def correlation_ratio(depth_m: np.ndarray, stride: int = 3, dilation: int = 3, m
     d = np.ascontiguousarray(depth_m, np.float32)
     if d.ndim != 2 or min(d.shape) <= 2 * dilation:
         return float("nan")
-    r1, f1 = immerkaer(d, 1)
-    rk, fk = immerkaer(d, dilation)
-    o, s = int(dilation), int(stride)
-    sel = (f1 & fk)[o::s, o::s]
-    a1, ak = r1[o::s, o::s][sel], rk[o::s, o::s][sel]
+    a1, ak = _immerkaer_pairs(d, int(stride), int(dilation))
     if a1.size < min_samples:
         return float("nan")
     h = a1.size // 2
     m1 = float(np.mean(np.partition(a1, h)[:h]))
     mk = float(np.mean(np.partition(ak, h)[:h]))
     return mk / m1 if m1 > 0 else float("inf")
+
+
+@numba.njit(cache=True, nogil=True)
+def _immerkaer_pairs(d, stride, dilation):
+    """At every ``stride``-th pixel from ``dilation`` (row by row) where both have all their taps
+    valid: |Immerkaer's operator| with taps 1 and ``dilation`` px apart (two 1-D arrays)."""
+    H, W = d.shape
+    o = dilation
+    n = len(range(o, H - o, stride)) * len(range(o, W - o, stride))
+    a1 = np.empty(n, np.float32)
+    ak = np.empty(n, np.float32)
+    n = 0
+    for y in range(o, H - o, stride):
+        for x in range(o, W - o, stride):
+            r1 = _immerkaer_at(d, y, x, 1)
+            rk = _immerkaer_at(d, y, x, o)
+            if r1 == r1 and rk == rk:
+                a1[n] = r1
+                ak[n] = rk
+                n += 1
+    return a1[:n], ak[:n]
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _immerkaer_at(d, y, x, s):
+    """|Immerkaer's operator| at one pixel, taps ``s`` px apart (inside the image), as
+    :func:`_immerkaer` sums it (rows first, float32); NaN where a tap is."""
+    t0 = d[y - s, x - s] - np.float32(2.0) * d[y - s, x] + d[y - s, x + s]
+    t1 = d[y, x - s] - np.float32(2.0) * d[y, x] + d[y, x + s]
+    t2 = d[y + s, x - s] - np.float32(2.0) * d[y + s, x] + d[y + s, x + s]
+    return abs(t0 - np.float32(2.0) * t1 + t2)
 
 
 def block_noise(depth_m: np.ndarray, block_px: int = 8) -> np.ndarray:
@@ -554,33 +589,50 @@ def block_noise(depth_m: np.ndarray, block_px: int = 8) -> np.ndarray:
         return np.zeros(d.shape, np.float32)
     H, W = d.shape
     b = int(block_px)
-    r, full = immerkaer(d)
-    r[~full] = np.inf                        # no value where the 3x3 window is not all valid
-    # per-block medians (the image padded to whole blocks)
     nby, nbx = -(-H // b), -(-W // b)
-    if nby * b != H or nbx * b != W:
-        r = cv2.copyMakeBorder(r, 0, nby * b - H, 0, nbx * b - W, cv2.BORDER_CONSTANT, value=np.inf)
+    r = np.full((nby * b, nbx * b), np.nan, np.float32)       # padded to whole blocks
+    r[:H, :W] = _immerkaer(d, 1)
+    # each block's values sorted (numpy's vectorised sort puts the invalid, NaN, last)
     blocks = np.sort(r.reshape(nby, b, nbx, b).transpose(0, 2, 1, 3).reshape(nby, nbx, b * b), axis=2)
-    n = np.isfinite(blocks).sum(axis=2)
-    sig = np.full((nby, nbx), np.inf, np.float32)
-    good = n >= 8
-    q = np.take_along_axis(blocks, np.clip(n // 4, 0, b * b - 1)[..., None], axis=2)[..., 0]
-    sig[good] = q[good] * np.float32(1.0 / IMMERKAER_Q1)
-    # median over each block and its 8 neighbours, blocks without enough pixels left out
-    nb = np.pad(sig, 1, constant_values=np.inf)
-    st = np.sort(np.stack([nb[i:i + nby, j:j + nbx] for i in range(3) for j in range(3)], axis=2), axis=2)
-    m = np.isfinite(st).sum(axis=2)
-    with np.errstate(invalid="ignore"):
-        med = np.where(m > 0, _sorted_median(st, m), 0.0).astype(np.float32)
-    return np.repeat(np.repeat(med, b, axis=0), b, axis=1)[:H, :W]
+    return _block_medians(blocks, H, W, b, np.float32(1.0 / IMMERKAER_Q1))
 
 
-def _sorted_median(a: np.ndarray, n: np.ndarray) -> np.ndarray:
-    """Median of the first ``n`` (per row, >= 0) values of each row of ``a`` sorted along its last axis."""
-    last = a.shape[-1] - 1
-    lo = np.take_along_axis(a, np.clip((n - 1) // 2, 0, last)[..., None], axis=-1)[..., 0]
-    hi = np.take_along_axis(a, np.clip(n // 2, 0, last)[..., None], axis=-1)[..., 0]
-    return 0.5 * (lo + hi)
+@numba.njit(cache=True, nogil=True)
+def _block_medians(blocks, H, W, b, scale):
+    """From each block's sorted values (``blocks`` (nby, nbx, b*b), NaN invalid, last): the lower
+    quartile x ``scale`` where at least 8 are valid, then the median over each block and its 8
+    neighbours that have one (0 where none has), spread over the block's pixels: (H, W) float32."""
+    nby, nbx, nn = blocks.shape
+    sig = np.full((nby, nbx), np.nan, np.float32)
+    for i in range(nby):
+        for j in range(nbx):
+            n = 0
+            while n < nn and blocks[i, j, n] == blocks[i, j, n]:
+                n += 1
+            if n >= 8:
+                sig[i, j] = blocks[i, j, n // 4] * scale
+    out = np.empty((H, W), np.float32)
+    nb = np.empty(9, np.float32)
+    for by in range(nby):
+        for bx in range(nbx):
+            m = 0
+            for i in range(max(0, by - 1), min(nby, by + 2)):
+                for j in range(max(0, bx - 1), min(nbx, bx + 2)):
+                    v = sig[i, j]
+                    if v == v:
+                        k = m                   # insertion into the sorted nb[:m]
+                        while k > 0 and nb[k - 1] > v:
+                            nb[k] = nb[k - 1]
+                            k -= 1
+                        nb[k] = v
+                        m += 1
+            med = np.float32(0.0)
+            if m > 0:
+                med = np.float32(0.5) * (nb[(m - 1) // 2] + nb[m // 2])
+            for y in range(by * b, min(H, by * b + b)):
+                for x in range(bx * b, min(W, bx * b + b)):
+                    out[y, x] = med
+    return out
 
 
 def local_noise(depth_m: np.ndarray, window_px: int = 7) -> np.ndarray:
@@ -737,6 +789,7 @@ def _occluded_fraction(depth, centres, radius_m, fx, fy, cx, cy, tol_m, rays, us
         u0 = fx * X / Z + cx
         v0 = fy * Y / Z + cy
         rp = 0.9 * radius_m * 0.5 * (fx + fy) / Z
+        K = X * X + Y * Y + Z * Z - radius_m * radius_m
         cnt = 0.0
         occ = 0.0
         for y in range(max(0, int(v0 - rp)), min(H, int(v0 + rp) + 2)):
@@ -749,19 +802,23 @@ def _occluded_fraction(depth, centres, radius_m, fx, fy, cx, cy, tol_m, rays, us
                 else:
                     a = (x - cx) / fx
                     b = (y - cy) / fy
-                nrm = np.sqrt(a * a + b * b + 1.0)
-                dx, dy, dz = a / nrm, b / nrm, 1.0 / nrm
-                tc = dx * X + dy * Y + dz * Z
-                disc = tc * tc - (X * X + Y * Y + Z * Z) + radius_m * radius_m
+                # along the ray (a, b, 1) t: depth t; the nearest point to the centre at depth m, the
+                # sphere met at depth m - sqrt(m^2 - (|C|^2 - R^2) / |ray|^2) where that is real
+                inv = 1.0 / (a * a + b * b + 1.0)
+                m = (a * X + b * Y + Z) * inv
+                disc = m * m - K * inv
                 if disc < 0.0:
                     continue
-                zs = (tc - np.sqrt(disc)) * dz
                 cnt += 1.0
+                # the sphere's front is nearer than m: a depth beyond m - tol occludes nothing
+                z = depth[y, x]
+                if not (z == z and z < m - tol_m and 0 < x < W - 1 and 0 < y < H - 1):
+                    continue
+                zs = m - np.sqrt(disc)
                 # a surface in front, not a string (netting, a tendril): the pixel and its 4-neighbours
                 lim = zs - tol_m
-                z = depth[y, x]
-                if (z == z and z < lim and 0 < x < W - 1 and 0 < y < H - 1 and depth[y, x - 1] < lim
-                        and depth[y, x + 1] < lim and depth[y - 1, x] < lim and depth[y + 1, x] < lim):
+                if (z < lim and depth[y, x - 1] < lim and depth[y, x + 1] < lim and depth[y - 1, x] < lim
+                        and depth[y + 1, x] < lim):
                     occ += 1.0
         if cnt > 0:
             out[i] = occ / cnt
@@ -864,10 +921,12 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
             ev = sphere_evidence(cut, uu, vv, cc[:, 2], radius_m, f, bands[0], bands[1], occluder_radii * radius_m,
                                  evidence_behind_radii * radius_m)
             need = np.full(cand.size, float(min_evidence))
-            if min_evidence_occluded < min_evidence:
-                occ = _occluded_fraction(d, cc, float(radius_m), float(fx), float(fy), float(cx), float(cy),
+            # only where the evidence lies between the two bars does the occlusion decide
+            mid = np.flatnonzero((ev >= min_evidence_occluded) & (ev < min_evidence))
+            if mid.size:
+                occ = _occluded_fraction(d, cc[mid], float(radius_m), float(fx), float(fy), float(cx), float(cy),
                                          float(occluder_radii * radius_m), rays_a, use_rays)
-                need[occ >= occluded_fraction] = min_evidence_occluded
+                need[mid[occ >= occluded_fraction]] = min_evidence_occluded
             ok[cand[~(ev >= need)]] = False
         cand_c.append(c[ok]); cand_area.append(a[ok]); cand_cap.append(cap[ok]); cand_k.append(kk[ok])
         cand_sig.append(sg[ok])

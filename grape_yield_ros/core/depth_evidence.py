@@ -51,8 +51,13 @@ def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps):
     n = us.shape[0]
     out = np.full((n, 4), np.nan)
     M = np.zeros((6, 6))
+    L = np.zeros((6, 6))
     b = np.zeros(6)
     v = np.zeros(6)
+    coef = np.zeros(6)
+    e = np.zeros(6)
+    col = np.zeros(6)
+    minv = np.zeros(6)
     for i in range(n):
         r = r_px[i]
         st = max(1, int(steps[i]))
@@ -98,24 +103,58 @@ def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps):
                 n_own += 1
         if n_own < 12:
             continue
-        for a in range(6):
-            for c in range(a):
-                M[a, c] = M[c, a]
-        if not (abs(np.linalg.det(M)) > 1e-300):
+        # M = L L^T (Cholesky); a pivot that is not positive: a singular fit
+        if not _cholesky6(M, L):
             continue
-        coef = np.linalg.solve(M, b)
-        Minv = np.linalg.inv(M)
-        ok = True
+        _chol_solve6(L, b, coef)
         for a in (3, 4, 5):
-            if not (Minv[a, a] > 0):
-                ok = False
-        if not ok:
+            e[:] = 0.0
+            e[a] = 1.0
+            _chol_solve6(L, e, col)
+            minv[a] = col[a]                 # the diagonal of M^-1
+        if not (minv[3] > 0 and minv[4] > 0 and minv[5] > 0):
             continue
-        out[i, 0] = coef[3] / np.sqrt(Minv[3, 3])
-        out[i, 1] = coef[4] / np.sqrt(Minv[4, 4])
-        out[i, 2] = coef[5] / np.sqrt(Minv[5, 5])
+        out[i, 0] = coef[3] / np.sqrt(minv[3])
+        out[i, 1] = coef[4] / np.sqrt(minv[4])
+        out[i, 2] = coef[5] / np.sqrt(minv[5])
         out[i, 3] = n_own / max(n_disk, 1)
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _cholesky6(M, L):
+    """Lower Cholesky factor of the symmetric 6x6 ``M`` (its upper triangle is read) into ``L``;
+    False where a pivot is not positive (a singular or indefinite matrix)."""
+    n = 6
+    for j in range(n):
+        s = M[j, j]
+        for k in range(j):
+            s -= L[j, k] * L[j, k]
+        if not (s > 1e-300):
+            return False
+        L[j, j] = np.sqrt(s)
+        for i in range(j + 1, n):
+            t = M[j, i]
+            for k in range(j):
+                t -= L[i, k] * L[j, k]
+            L[i, j] = t / L[j, j]
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _chol_solve6(L, b, x):
+    """Solve ``L L^T x = b`` (6x6) into ``x``."""
+    n = 6
+    for i in range(n):
+        s = b[i]
+        for k in range(i):
+            s -= L[i, k] * x[k]
+        x[i] = s / L[i, i]
+    for i in range(n - 1, -1, -1):
+        s = x[i]
+        for k in range(i + 1, n):
+            s -= L[k, i] * x[k]
+        x[i] = s / L[i, i]
 
 
 def _fits(depth, us, vs, zc, radius_m, focal_px, occ_tol, behind_tol, points_per_radius):
