@@ -520,7 +520,15 @@ def _frame_noise(img: np.ndarray) -> float:
     per block. 0 where fewer than 9 such pixels."""
     r, full = immerkaer(img)
     v = r[full]
-    return float(np.percentile(v, 25) / IMMERKAER_Q1) if v.size >= 9 else 0.0
+    if v.size < 9:
+        return 0.0
+    # np.percentile(v, 25) (linear interpolation) from one partition: a tenth of its time here
+    pos = 0.25 * (v.size - 1)
+    lo = int(pos)
+    part = np.partition(v, lo)
+    a = float(part[lo])
+    q = a + (float(part[lo + 1:].min()) - a) * (pos - lo) if pos > lo else a
+    return q / IMMERKAER_Q1
 
 
 def _some_sphere_evidence(fit: np.ndarray) -> np.ndarray:
