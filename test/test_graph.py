@@ -323,3 +323,24 @@ def test_soak_memory_stays_flat(dds_environ):
 
     curve = rss_curve(r["rss"], points=10)
     assert len(curve) == 10 and curve[0][0] < curve[-1][0] and all(mb > 100 for _, mb in curve)
+
+
+def test_stop_has_a_node_that_ignores_ctrl_c_write_its_stacks_then_kills_it():
+    from grape_yield_ros.ros import graph as G
+
+    code = ("import signal, time\n"
+            "from grape_yield_ros.ros.frame_node import dump_stacks_on_sigusr1\n"
+            "signal.signal(signal.SIGINT, signal.SIG_IGN)\n"
+            "dump_stacks_on_sigusr1()\n"
+            "def stuck_in_teardown():\n"
+            "    time.sleep(60)\n"
+            "print('up', flush=True)\n"
+            "stuck_in_teardown()\n")
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    assert p.stdout.readline().strip() == "up"
+    t0 = time.monotonic()
+    codes = G.stop({"stuck": p}, timeout=1.0)
+    assert codes == {"stuck": -9}
+    assert time.monotonic() - t0 < 10
+    log = p.stdout.read()
+    assert "stuck_in_teardown" in log and "Current thread" in log, log

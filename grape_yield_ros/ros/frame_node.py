@@ -147,6 +147,16 @@ def quiet_teardown() -> None:
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
 
 
+def dump_stacks_on_sigusr1() -> None:
+    """SIGUSR1 makes this process write every thread's Python stack to stderr (faulthandler) and go
+    on: what ``graph.stop`` asks of a node that has not stopped after Ctrl-C, so its log says where."""
+    import faulthandler
+    import signal
+
+    if hasattr(signal, "SIGUSR1"):
+        faulthandler.register(signal.SIGUSR1, all_threads=True)
+
+
 def spin_node(factory, args=None) -> int:
     """Init rclpy, build the node with ``factory()``, spin until Ctrl-C / shutdown.
 
@@ -159,6 +169,7 @@ def spin_node(factory, args=None) -> int:
     from .dds import apply_loopback_env
 
     apply_loopback_env()  # DDS on this machine unless the user chose their own set-up
+    dump_stacks_on_sigusr1()
     rclpy.init(args=args)
     node = None
     try:

@@ -18,12 +18,15 @@ NAME``, setup.py) and a module (``python -m grape_yield_ros.ros.NAME_node``).
 from __future__ import annotations
 
 import importlib
+import logging
 import os
 import signal
 import subprocess
 import sys
 
 from ..messages.results import NAMESPACE
+
+log = logging.getLogger(__name__)
 
 #: node name -> (module under grape_yield_ros.ros, class), in data-flow order
 NODES = {
@@ -79,9 +82,10 @@ def run_in_process(names: list[str], args: list[str], executor: str = "single", 
 
     from ..errors import GrapeYieldError
     from .dds import apply_loopback_env
-    from .frame_node import quiet_teardown
+    from .frame_node import dump_stacks_on_sigusr1, quiet_teardown
 
     apply_loopback_env()
+    dump_stacks_on_sigusr1()
     rclpy.init(args=[sys.argv[0]] + args)
     nodes = []
     try:
@@ -130,7 +134,9 @@ def spawn(names: list[str], args: list[str], env: dict | None = None, **popen) -
 
 def stop(procs: dict[str, subprocess.Popen], timeout: float = 10.0) -> dict[str, int]:
     """Stop the processes one after the other in their order (data flow: the ingest first, while its
-    subscribers still take what it sent): SIGINT, then SIGKILL after ``timeout``. Their exit codes."""
+    subscribers still take what it sent): SIGINT, then SIGKILL after ``timeout``. A node that has not
+    stopped by then is first sent SIGUSR1, on which it writes every thread's stack to its stderr
+    (``frame_node.dump_stacks_on_sigusr1``), so that its log says where it hung. Their exit codes."""
     codes = {}
     for n, p in procs.items():
         if p.poll() is None:
@@ -138,6 +144,11 @@ def stop(procs: dict[str, subprocess.Popen], timeout: float = 10.0) -> dict[str,
         try:
             codes[n] = p.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
-            p.kill()
-            codes[n] = p.wait()
+            log.warning("%s did not stop within %.0f s of SIGINT: killed (its stacks are in its log)", n, timeout)
+            p.send_signal(signal.SIGUSR1)
+            try:
+                codes[n] = p.wait(timeout=2.0)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                codes[n] = p.wait()
     return codes
