@@ -235,7 +235,10 @@ def test_slow_stage_drops_old_frames_and_a_stalled_subscriber_never_blocks_inges
         codes, logs = _stop(procs)
     frames = n_frames * passes
     assert took < 0.02 * frames + 3.0                 # the replay kept its pace
-    assert f"{frames} frames out" in logs["ingest"], logs["ingest"]   # ingest was never held up
+    # ingest was never held up: a subscriber that blocked it would stop it after a frame or two. Its camera
+    # inputs are best effort (a live driver's QoS), so at 50 Hz on a loaded machine one message may be lost
+    out = re.search(r"\[grape\.ingest\]: (\d+) frames out", logs["ingest"])
+    assert out and int(out.group(1)) >= frames - 2, logs["ingest"]
     m = re.search(r"\[grape\.depth_peaks\]: (\d+) frames, .*; (\d+) dropped", logs["depth_peaks"])
     assert m, logs["depth_peaks"]
     done, dropped = int(m.group(1)), int(m.group(2))
