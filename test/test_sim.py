@@ -434,3 +434,18 @@ def test_azure_wfov_bag_sees_a_circle_from_a_quarter_metre(tmp_path):
     assert 0.6 < r_px / r_px_n < 1.6
     with pytest.raises(ParameterError, match="depth_mode"):
         simulate("note10", "field", 1, 1, tmp_path / "x.mcap", depth_mode="WFOV_2X2BINNED")
+
+
+def test_simulate_berry_radius_sets_the_bunches_berry_sizes(tmp_path):
+    out = tmp_path / "big.mcap"
+    _run_cli(["simulate", "--profile", "note10", "--scene", "lab", "--frames", "1", "--seed", "5",
+              "--berries", "40", "60", "--berry-radius", "9", "10.5", "-o", str(out)])
+    b = json.loads(out.with_suffix(".truth.json").read_text())["frames"][0]["berries"]
+    r = np.array([x["radius_mm"] for x in b if not x["withered"]])     # withered ones shrink
+    k = 9.75 / 7.0                                     # the small berries scale with the range's centre
+    assert np.all(((r >= 9.0) & (r <= 10.5)) | ((r >= 4.0 * k - 1e-3) & (r <= 5.0 * k + 1e-3))), r
+    assert np.mean(r >= 9.0) > 0.6
+    from grape_yield_ros.cli import main
+
+    assert main(["simulate", "--frames", "1", "--berry-radius", "8", "6", "-o", str(tmp_path / "x.mcap")]) == 2
+    assert not (tmp_path / "x.mcap").exists()

@@ -30,6 +30,9 @@ def add_arguments(p):
     p.add_argument("--compression", choices=("none", "zstd"), default="none", help="MCAP chunk compression")
     p.add_argument("--berries", type=int, nargs=2, metavar=("MIN", "MAX"), default=None,
                    help="berries per bunch (default 40 250)")
+    p.add_argument("--berry-radius", type=float, nargs=2, metavar=("MIN", "MAX"), default=None,
+                   help="volume-equivalent radius range of the bunches' berries, mm (default 6.5 7.5: a wine "
+                        "grape; table grapes are larger); the small berries (millerandage) scale with it")
     p.add_argument("--sensor-variant", default="default", metavar="NAME",
                    help="ToF sensor variant (README table; `--sensor-variant list` lists them): noise law, "
                         "correlated noise, vendor smoothing, scattering bias, IR scattering, saturation, confidence")
@@ -65,6 +68,13 @@ def run(args) -> int:
         if not 1 <= lo <= hi:
             raise ParameterError("berries", args.berries, "1 <= MIN <= MAX")
         kw.update(berries_min=lo, berries_max=hi)
+    if args.berry_radius:
+        lo, hi = args.berry_radius
+        if not 1.0 <= lo <= hi <= 30.0:
+            raise ParameterError("berry_radius", args.berry_radius, "1 <= MIN <= MAX <= 30 (mm)")
+        d = SimParams()
+        k = 0.5 * (lo + hi) / (0.5 * sum(d.radius_large_mm))
+        kw.update(radius_large_mm=(lo, hi), radius_small_mm=tuple(k * r for r in d.radius_small_mm))
     simulate(args.profile, args.scene, args.frames, args.seed, args.output, params=SimParams(**kw),
              color_encoding=args.color_encoding, depth_encoding=args.depth_encoding,
              compression=None if args.compression == "none" else args.compression,
