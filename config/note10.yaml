@@ -116,6 +116,8 @@
       keep_rays: 0.5
       fit_centre_min_px: 12.0
       min_rays: 8
+      edge_outer_fraction: 0.5
+      rescale_min_px: 12.0
       relative_floor: 0.05
       edge_floor_px: 1.0
       min_berries: 5

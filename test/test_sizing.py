@@ -46,6 +46,21 @@ def test_edge_radii_find_the_silhouette_of_packed_berries():
     assert np.isnan(r[0])
 
 
+def test_the_edge_is_the_outermost_strong_fall_not_a_highlight_inside():
+    import dataclasses
+
+    # a berry of radius 8 px with a bright core of 5 px (a highlight): the core's fall (130 levels) is
+    # steeper than the silhouette's (80), which is still more than half as steep
+    yy, xx = np.mgrid[0:80, 0:80]
+    d = np.hypot(xx - 40.2, yy - 39.7)
+    img = cv2.GaussianBlur(np.where(d < 5.0, 250.0, np.where(d < 8.0, 120.0, 40.0)).astype(np.float32), (0, 0), 0.7)
+    at = np.array([[40.2, 39.7]])
+    r, _, _ = edge_radii(img, at, np.array([8.0]), SizingParams())
+    assert r[0] == pytest.approx(8.0, abs=0.3)
+    steepest = dataclasses.replace(SizingParams(), edge_outer_fraction=1.0)
+    assert edge_radii(img, at, np.array([8.0]), steepest)[0][0] == pytest.approx(5.0, abs=0.3)
+
+
 def test_hough_radii_find_a_circle_near_the_berry():
     img = _shaded_berries(200, 200, [(100, 100, 30, 1.0), (160, 100, 30, 1.1)]).clip(0, 255).astype(np.uint8)
     r = hough_radii(img, np.array([[100.0, 100.0], [10.0, 190.0]]), np.array([32.0, 32.0]), SizingParams())

@@ -448,6 +448,14 @@ class SizingParams(StageParams):
                                            "unknowns on a few-pixel circle are ill-posed: the detection's centre is "
                                            "kept)", lo=0.0, hi=1000.0, unit="px")
     min_rays: int = param(8, "a berry with fewer rays consistent with its circle has no colour size", lo=3, hi=360)
+    edge_outer_fraction: float = param(0.5, "colour: a ray's edge is its outermost fall at least this fraction "
+                                            "as steep as its steepest (a highlight's fall and the limb's shading "
+                                            "lie inside the silhouette); 1: the steepest fall", lo=0.05, hi=1.0)
+    rescale_min_px: float = param(12.0, "colour: look again for the edges over the frame's own berry scale "
+                                        "(the first pass's median size) where that is larger than the prior, or "
+                                        "where the prior radius is at least this many pixels of the image sized "
+                                        "in (on fewer an edge reads inside the silhouette)", lo=0.0, hi=1000.0,
+                                  unit="px")
     relative_floor: float = param(0.05, "the least relative error of one colour size: a berry is no sphere, and "
                                          "its silhouette shows two of its three axes (a prolate berry 1.15 times "
                                          "as long as wide looks 2 % larger side-on, 5 % smaller end-on, than its "

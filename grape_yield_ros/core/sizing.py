@@ -142,7 +142,14 @@ def edge_radii(grey: np.ndarray, uv: np.ndarray, r_px: np.ndarray, p: SizingPara
     n_rad = int(np.clip(np.ceil(2.0 * (p.search_hi - p.search_lo) * np.median(r_px)), 16, 96))
     I, rad, ang = _rays(grey, uv, r_px, p.search_lo, p.search_hi, p.rays, n_rad)
     dI = np.gradient(I, axis=2)
-    k = np.argmin(dI[..., 1:-1], axis=2) + 1                 # the steepest fall, not at the ends
+    # the silhouette: the outermost fall along the ray (not at its ends) at least edge_outer_fraction as
+    # steep as its steepest; a highlight's fall and the limb's shading, steep near the rim, lie inside it
+    inner = dI[..., 1:-1]
+    steepest = inner.min(axis=2, keepdims=True)
+    falls = (inner <= dI[..., :-2]) & (inner <= dI[..., 2:]) & (inner <= p.edge_outer_fraction * steepest) \
+        & (steepest < 0)
+    outer = falls.shape[2] - 1 - np.argmax(falls[..., ::-1], axis=2)
+    k = np.where(falls.any(axis=2), outer, np.argmin(inner, axis=2)) + 1
     take = lambda a, j: np.take_along_axis(a, j[..., None], 2)[..., 0]  # noqa: E731
     a, b, c = take(dI, k - 1), take(dI, k), take(dI, k + 1)
     den = a - 2.0 * b + c
@@ -368,10 +375,13 @@ def size_berries(berries: Berries, frame, params, depth_m: np.ndarray | None = N
         sigma = float(np.clip(np.median(r_px[fin]) / 30.0, 0.5, 2.0)) if fin.any() else 1.0
         g = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), sigma)
         meas_px[fin], se_px[fin], _ = edge_radii(g, uv[fin], r_px[fin], p)
-        # second pass at the frame's own scale: the search range follows the bunch's berries, not the prior
+        # second pass at the frame's own scale: the search range follows the bunch's berries, not the prior.
+        # On berries a few pixels wide an edge reads part of a pixel inside the silhouette (the limb's
+        # shading, the blur), so there a first pass that finds them smaller than the prior does not move the
+        # range (that would compound the bias); one that finds them larger does
         ok = np.isfinite(meas_px)
-        if ok.sum() >= p.min_berries:
-            ratio = float(np.median(meas_px[ok] / r_px[ok]))
+        ratio = float(np.median(meas_px[ok] / r_px[ok])) if ok.sum() >= p.min_berries else 1.0
+        if ok.sum() >= p.min_berries and (ratio > 1.0 or np.median(r_px[fin]) >= p.rescale_min_px):
             meas_px[fin], se_px[fin], _ = edge_radii(g, uv[fin], r_px[fin] * ratio, p)
         else:
             ratio = 1.0
