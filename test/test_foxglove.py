@@ -1,6 +1,7 @@
 """graph --foxglove: a real WebSocket client subscribes to /grape/yield and decodes what it gets."""
 
 import json
+import signal
 import socket
 import struct
 import subprocess
@@ -18,6 +19,20 @@ def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def _stopped(p, timeout=30.0):
+    """The output of a process sent SIGTERM; one that has not stopped within ``timeout`` writes its
+    threads' stacks (SIGUSR1: faulthandler, as every node process registers) and is killed, so that
+    it neither hides where it hung nor runs on under the later tests."""
+    try:
+        return p.communicate(timeout=timeout)[0]
+    except subprocess.TimeoutExpired:
+        p.send_signal(signal.SIGUSR1)
+        time.sleep(2.0)
+        p.kill()
+        out = p.communicate()[0]
+        raise AssertionError(f"{p.args[3:5]} did not stop within {timeout:.0f} s of SIGTERM:\n{out[-8000:]}")
 
 
 def test_foxglove_client_receives_and_decodes_yield(dds_env):
@@ -67,9 +82,9 @@ def test_foxglove_client_receives_and_decodes_yield(dds_env):
         for p in (replay, graph):
             if p is not None and p.poll() is None:
                 p.terminate()
-        out = graph.communicate(timeout=30)[0]
+        out = _stopped(graph)
         if replay is not None:
-            replay.communicate(timeout=30)
+            _stopped(replay)
     assert len(got) == 2, out
     frames = {f.stamp_ns: f for f in FrameReader(BAG)}
     for y in got:
