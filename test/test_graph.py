@@ -347,3 +347,17 @@ def test_stop_has_a_node_that_ignores_ctrl_c_write_its_stacks_then_kills_it():
     assert time.monotonic() - t0 < 10
     log = p.stdout.read()
     assert "stuck_in_teardown" in log and "Current thread" in log, log
+
+
+def test_a_teardown_that_hangs_writes_its_stacks_and_exits():
+    code = ("import time\n"
+            "from grape_yield_ros.ros import frame_node\n"
+            "frame_node.TEARDOWN_LIMIT_S = 1.0\n"
+            "def destroy_stuck_in_dds():\n"
+            "    time.sleep(60)\n"
+            "frame_node.quiet_teardown()\n"
+            "destroy_stuck_in_dds()\n")
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    assert r.returncode == 1 and time.monotonic() - t0 < 20
+    assert "destroy_stuck_in_dds" in r.stderr, r.stderr

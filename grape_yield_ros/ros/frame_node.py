@@ -134,17 +134,25 @@ def final_log(node, text: str) -> None:
         print(f"[INFO] [{node.get_fully_qualified_name().lstrip('/').replace('/', '.')}]: {text}", file=sys.stderr)
 
 
+#: seconds the nodes' teardown may take before the process writes its stacks and exits (status 1)
+TEARDOWN_LIMIT_S = 8.0
+
+
 def quiet_teardown() -> None:
     """Ignore further Ctrl-C and SIGTERM while the nodes are destroyed: rclpy's handler shuts the
     context down (destroying its nodes) and then hands the signal on to Python, whose
     KeyboardInterrupt, or a second signal (the terminal's and the graph's stop), would otherwise
-    land inside ``destroy_node``."""
+    land inside ``destroy_node``. A teardown stuck longer than ``TEARDOWN_LIMIT_S`` (in DDS, say)
+    makes the process write every thread's stack to stderr and exit with status 1 (faulthandler's
+    watchdog), instead of ignoring the signals for ever."""
+    import faulthandler
     import signal
     import threading
 
     if threading.current_thread() is threading.main_thread():
         signal.signal(signal.SIGINT, signal.SIG_IGN)
         signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        faulthandler.dump_traceback_later(TEARDOWN_LIMIT_S, exit=True)
 
 
 def dump_stacks_on_sigusr1() -> None:
