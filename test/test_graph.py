@@ -361,3 +361,19 @@ def test_a_teardown_that_hangs_writes_its_stacks_and_exits():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
     assert r.returncode == 1 and time.monotonic() - t0 < 20
     assert "destroy_stuck_in_dds" in r.stderr, r.stderr
+
+
+def test_ctrl_c_while_a_node_is_being_built_is_a_normal_stop(dds_env):
+    # the context shut down under the constructor, as rclpy's SIGINT handler does: exit 0, no traceback
+    code = ("import sys, rclpy\n"
+            "from rclpy.node import Node\n"
+            "from std_msgs.msg import String\n"
+            "from grape_yield_ros.ros.frame_node import spin_node\n"
+            "class Slow(Node):\n"
+            "    def __init__(self):\n"
+            "        super().__init__('slow_to_build')\n"
+            "        rclpy.shutdown()\n"
+            "        self.create_publisher(String, 'x', 1)\n"
+            "sys.exit(spin_node(Slow))\n")
+    r = subprocess.run([sys.executable, "-c", code], env=dds_env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0 and "Traceback" not in r.stderr, r.stderr

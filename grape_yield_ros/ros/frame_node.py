@@ -187,6 +187,11 @@ def spin_node(factory, args=None) -> int:
         pass
     except GrapeYieldError:
         return 2  # already logged by the node, naming the bad value
+    except Exception:
+        # Ctrl-C while the node is still being built: rclpy's handler shuts the context down under the
+        # constructor (RCLError "context is invalid"), a normal stop; anything else goes on up
+        if rclpy.ok():
+            raise
     finally:
         quiet_teardown()
         if node is not None:
