@@ -72,7 +72,8 @@ def test_graph_in_processes_gives_the_berries_of_process(tmp_path, dds_env):
         codes, logs = _stop(procs)
     for n, log in logs.items():
         assert "Traceback" not in log, (n, log)
-    assert all(c == 0 for c in codes.values()), {n: (c, logs[n][-2000:]) for n, c in codes.items() if c != 0}
+    # a node that had to be killed wrote its threads' stacks after its start-up lines: all of it
+    assert all(c == 0 for c in codes.values()), {n: (c, logs[n][-12000:]) for n, c in codes.items() if c != 0}
     # every stage saw every frame: the summary each node logs at its end says "0 dropped"
     import re
     for n, log in logs.items():

@@ -165,6 +165,24 @@ def dump_stacks_on_sigusr1() -> None:
         faulthandler.register(signal.SIGUSR1, all_threads=True)
 
 
+#: the longest an executor waits before it looks again whether the context was shut down (s)
+SHUTDOWN_POLL_S = 0.5
+
+
+def spin_until_shutdown(*nodes, executor=None) -> None:
+    """Spin ``nodes`` on ``executor`` (default: a single-threaded one) until the context is shut down
+    (Ctrl-C, SIGTERM). Each wait ends after at most ``SHUTDOWN_POLL_S``, so a stop request that lands
+    between two waits (rclpy's signal handler wakes only a wait in progress) still ends the spin."""
+    import rclpy
+    from rclpy.executors import SingleThreadedExecutor
+
+    ex = executor if executor is not None else SingleThreadedExecutor()
+    for node in nodes:
+        ex.add_node(node)
+    while rclpy.ok():
+        ex.spin_once(timeout_sec=SHUTDOWN_POLL_S)
+
+
 def spin_node(factory, args=None) -> int:
     """Init rclpy, build the node with ``factory()``, spin until Ctrl-C / shutdown.
 
@@ -182,7 +200,7 @@ def spin_node(factory, args=None) -> int:
     node = None
     try:
         node = factory()
-        rclpy.spin(node)
+        spin_until_shutdown(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except GrapeYieldError:

@@ -82,7 +82,7 @@ def run_in_process(names: list[str], args: list[str], executor: str = "single", 
 
     from ..errors import GrapeYieldError
     from .dds import apply_loopback_env
-    from .frame_node import dump_stacks_on_sigusr1, quiet_teardown
+    from .frame_node import dump_stacks_on_sigusr1, quiet_teardown, spin_until_shutdown
 
     apply_loopback_env()
     dump_stacks_on_sigusr1()
@@ -98,7 +98,7 @@ def run_in_process(names: list[str], args: list[str], executor: str = "single", 
             ex.add_node(node)
         if ready is not None:
             ready(nodes)
-        ex.spin()
+        spin_until_shutdown(executor=ex)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except GrapeYieldError:
