@@ -21,26 +21,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _stopped(p, timeout=30.0):
-    """The output of a process sent SIGTERM; one that has not stopped within ``timeout`` writes its
-    threads' stacks (SIGUSR1: faulthandler, as every node process registers) and is killed, so that
-    it neither hides where it hung nor runs on under the later tests."""
-    try:
-        return p.communicate(timeout=timeout)[0]
-    except subprocess.TimeoutExpired:
-        p.send_signal(signal.SIGUSR1)
-        time.sleep(2.0)
-        p.kill()
-        out = p.communicate()[0]
-        raise AssertionError(f"{p.args[3:5]} did not stop within {timeout:.0f} s of SIGTERM:\n{out[-8000:]}")
-
-
 def test_foxglove_client_receives_and_decodes_yield(dds_env):
     pytest.importorskip("foxglove")
     from websockets.sync.client import connect
 
     from grape_yield_ros.bag.reader import FrameReader
     from grape_yield_ros.messages.typestore import get_typestore
+    from grape_yield_ros.ros import graph as G
 
     port = _free_port()
     graph = subprocess.Popen([sys.executable, "-m", "grape_yield_ros.cli", "graph", "--detector", "peaks",
@@ -79,12 +66,15 @@ def test_foxglove_client_receives_and_decodes_yield(dds_env):
                 got.append(get_typestore().deserialize_cdr(msg[13:], "grape_yield_msgs/msg/YieldEstimate"))
         ws.close()
     finally:
-        for p in (replay, graph):
-            if p is not None and p.poll() is None:
-                p.terminate()
-        out = _stopped(graph)
-        if replay is not None:
-            _stopped(replay)
+        # SIGTERM; one that has not stopped 30 s later writes its stacks (SIGUSR1) and is killed, so that it
+        # neither hides where it hung nor runs on under the later tests
+        codes = G.stop({n: p for n, p in (("replay", replay), ("graph", graph)) if p is not None}, timeout=30.0,
+                       sig=signal.SIGTERM)
+        out = graph.stdout.read()
+        replay_out = replay.stdout.read() if replay is not None else ""
+    # (a process without the SIGUSR1 stack dump dies of SIGUSR1 itself)
+    killed = [n for n, c in codes.items() if c in (-signal.SIGKILL, -signal.SIGUSR1)]
+    assert not killed, f"{killed} did not stop within 30 s of SIGTERM:\n{out[-8000:]}\n{replay_out[-3000:]}"
     assert len(got) == 2, out
     frames = {f.stamp_ns: f for f in FrameReader(BAG)}
     for y in got:

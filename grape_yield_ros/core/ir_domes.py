@@ -522,7 +522,7 @@ def _frame_noise(img: np.ndarray) -> float:
     v = r[full]
     if v.size < 9:
         return 0.0
-    # np.percentile(v, 25) (linear interpolation) from one partition: a tenth of its time here
+    # np.percentile(v, 25) (linear interpolation) from one partition instead of its two
     pos = 0.25 * (v.size - 1)
     lo = int(pos)
     part = np.partition(v, lo)

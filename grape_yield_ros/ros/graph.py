@@ -132,19 +132,21 @@ def spawn(names: list[str], args: list[str], env: dict | None = None, **popen) -
     return {n: subprocess.Popen(node_command(n, args), env=env, **popen) for n in names}
 
 
-def stop(procs: dict[str, subprocess.Popen], timeout: float = 10.0) -> dict[str, int]:
+def stop(procs: dict[str, subprocess.Popen], timeout: float = 10.0, sig: int = signal.SIGINT) -> dict[str, int]:
     """Stop the processes one after the other in their order (data flow: the ingest first, while its
-    subscribers still take what it sent): SIGINT, then SIGKILL after ``timeout``. A node that has not
-    stopped by then is first sent SIGUSR1, on which it writes every thread's stack to its stderr
-    (``frame_node.dump_stacks_on_sigusr1``), so that its log says where it hung. Their exit codes."""
+    subscribers still take what it sent): ``sig`` (Ctrl-C's SIGINT), then SIGKILL after ``timeout``. A
+    node that has not stopped by then is first sent SIGUSR1, on which it writes every thread's stack to
+    its stderr (``frame_node.dump_stacks_on_sigusr1``), so that its log says where it hung. Their exit
+    codes."""
     codes = {}
     for n, p in procs.items():
         if p.poll() is None:
-            p.send_signal(signal.SIGINT)
+            p.send_signal(sig)
         try:
             codes[n] = p.wait(timeout=timeout)
         except subprocess.TimeoutExpired:
-            log.warning("%s did not stop within %.0f s of SIGINT: killed (its stacks are in its log)", n, timeout)
+            log.warning("%s did not stop within %.0f s of %s: killed (its stacks are in its log)", n, timeout,
+                        signal.Signals(sig).name)
             p.send_signal(signal.SIGUSR1)
             try:
                 codes[n] = p.wait(timeout=2.0)

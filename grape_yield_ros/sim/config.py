@@ -50,6 +50,8 @@ def range_scale(profile: str, depth_mode: str = "NFOV_UNBINNED") -> float:
     """How near a depth mode works against the profile's NFOV one: the ratio of their nearest
     scene depths (1 for note10 and NFOV)."""
     return WORKING_RANGES[(profile, depth_mode)][0][0] / WORKING_RANGES[(profile, "NFOV_UNBINNED")][0][0]
+
+
 SCENES = ("field", "lab", "vine", "checkerboard")
 CULTIVARS = ("chardonnay", "red")
 
