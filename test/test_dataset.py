@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from grape_yield_ros.cli import main
-from grape_yield_ros.errors import GrapeYieldError
+from grape_yield_ros.errors import GrapeYieldError, ParameterError
 from grape_yield_ros.train.dataset import (DatasetOptions, assign_splits, bunch_box, camera_realism, composite,
-                                           label_coverage, make_dataset, yolo_label_lines)
+                                           label_coverage, load_backgrounds, make_dataset, yolo_label_lines)
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
 LAB = BAGS / "note10_lab.mcap"
@@ -164,3 +164,47 @@ def test_real_training_images_join_the_training_split_only(tmp_path):
     lines = (out / "labels" / "train" / "real_real_train_00000.txt").read_text().splitlines()
     assert [ln.split()[0] for ln in lines] == ["0", "0", "1"]       # two berries and the bunch around them
     assert not list((out / "images" / "val").glob("real_*")) and not list((out / "images" / "test").glob("real_*"))
+
+
+def test_a_labelled_photo_as_background_has_its_labelled_objects_painted_out(tmp_path):
+    # a real labelled split used as backgrounds (soil, bark, leaves): its berries must not stay in it,
+    # or the detector learns that berries are background
+    split = tmp_path / "real" / "train"
+    (split / "images").mkdir(parents=True)
+    (split / "labels").mkdir()
+    rng = np.random.default_rng(1)
+    img = (rng.uniform(0, 1, (320, 480, 3)) * np.array([40, 160, 60])).astype(np.uint8)
+    berries = [(120, 100), (300, 220), (400, 60)]
+    for x, y in berries:
+        cv2.circle(img, (x, y), 18, (60, 40, 230), -1)            # red berries on leafy green
+    cv2.imwrite(str(split / "images" / "p1.png"), img)
+    (split / "labels" / "p1.txt").write_text(
+        "".join(f"0 {x / 480:.5f} {y / 320:.5f} {36 / 480:.5f} {36 / 320:.5f}\n" for x, y in berries))
+    cv2.imwrite(str(tmp_path / "plain.png"), img)                   # the same photo with no label file
+    labelled, plain = load_backgrounds([split / "images", tmp_path / "plain.png"], 480, None)
+    red = lambda im: int(np.count_nonzero((im[:, :, 2] > 180) & (im[:, :, 1] < 100)))   # noqa: E731
+    assert red(plain) > 0.9 * len(berries) * np.pi * 18 ** 2
+    assert red(labelled) == 0
+    # what lies outside the boxes is untouched
+    far = np.ones(img.shape[:2], bool)
+    for x, y in berries:
+        far[max(0, y - 30):y + 30, max(0, x - 30):x + 30] = False
+    assert np.array_equal(labelled[far], plain[far])
+
+
+def test_negatives_are_backgrounds_alone_with_empty_labels(tmp_path):
+    out = tmp_path / "ds"
+    report = make_dataset([LAB], [_background(tmp_path / "bg.png")], out,
+                          options=DatasetOptions(augment_copies=1, realism=0.0, min_coverage=0.0, negatives=1.0,
+                                                 split=(1.0, 0.0, 0.0)))
+    assert report["background_only_images"] == {"train": 6, "val": 0, "test": 0}
+    assert report["images"]["train"] == 6 * 2 + 6
+    negs = sorted((out / "images" / "train").glob("*_neg.jpg"))
+    assert len(negs) == 6
+    for p in negs:
+        assert (out / "labels" / "train" / f"{p.stem}.txt").read_text() == ""
+        im = cv2.imread(str(p))
+        assert im.shape[:2] == cv2.imread(str(negs[0])).shape[:2] and im[:, :, 1].mean() > im[:, :, 2].mean()
+    assert DatasetOptions().negatives == 0.0
+    with pytest.raises(ParameterError, match="negatives"):
+        DatasetOptions(negatives=1.5)

@@ -8,7 +8,9 @@ HELP = "unsupervised YOLO dataset from lab bags: berry and bunch boxes from dept
 def add_arguments(p):
     p.add_argument("bags", nargs="+", metavar="LAB_BAG", help="lab (turntable) bags, one bunch each")
     p.add_argument("--backgrounds", nargs="+", required=True, metavar="BG",
-                   help="background sources: bags (their colour frames), images, or folders of images")
+                   help="background sources: bags (their colour frames), images, or folders of images; an "
+                        "image with a YOLO label file (.../images/X.jpg, .../labels/X.txt) has its labelled "
+                        "objects painted out first")
     p.add_argument("-o", "--out", required=True, metavar="DIR", help="new YOLO dataset directory")
     p.add_argument("--params-file", metavar="YAML", help="ROS --params-file with stage parameters")
     p.add_argument("--max-depth-m", type=float, default=0.3, help="depth cut (paper s.4.1.1: 0.3 m)")
@@ -23,6 +25,9 @@ def add_arguments(p):
     p.add_argument("--min-coverage", type=float, default=0.6, metavar="F",
                    help="drop frames whose berry labels cover less of the bunch than F x the median frame "
                         "(the depth stage found few of its berries; 0 = keep all)")
+    p.add_argument("--negatives", type=float, default=0.0, metavar="P",
+                   help="probability per frame of one more image: a random background alone, with no labels "
+                        "(default 0)")
     p.add_argument("--add-real-train", nargs="+", default=[], metavar="SPLIT_DIR",
                    help="also put these hand-labelled YOLO split directories (images/ + labels/, e.g. "
                         "../shared/data/iagi_table_grape_berries/train) into the training split; never one you "
@@ -43,7 +48,7 @@ def run(args) -> int:
     params = load_params_file(args.params_file) if args.params_file else PipelineParams.defaults()
     opts = DatasetOptions(max_depth_m=args.max_depth_m, image_width=args.image_width, augment_copies=args.augment,
                           bunch_margin_px=args.bunch_margin, realism=args.realism, min_coverage=args.min_coverage,
-                          seed=args.seed)
+                          negatives=args.negatives, seed=args.seed)
     progress = Progress(None, "frames", stream=sys.stderr)
     try:
         report = make_dataset(args.bags, args.backgrounds, args.out, params, opts, progress=progress,

@@ -11,7 +11,9 @@ No hand labels. For each colour/depth pair of a lab (turntable) bag:
    with a ``bunch_margin_px`` margin;
 3. the image is written at ``image_width`` wide, plus ``augment_copies`` copies in which the
    bunch, cut out by its registered depth mask, lies over a random background image (a
-   vine bag's colour frame, or a photo), with the same labels (paper s.4.1.3);
+   vine bag's colour frame, or a photo, whose own labelled objects are painted out), with the
+   same labels (paper s.4.1.3); with ``negatives`` > 0, some frames also get an image of a
+   background alone, with no labels;
 4. every image may also get what a real camera varies (:func:`camera_realism`): white
    balance, exposure, gamma, defocus or motion blur, sensor noise, JPEG quality.
 
@@ -62,6 +64,7 @@ class DatasetOptions:
     realism: float = 0.8              # probability that an image gets camera_realism
     mask_dilate_px: int = 3           # grow the depth mask over the berry rims the confidence filter drops
     min_coverage: float = 0.6         # drop frames whose labels cover less than this x the median coverage
+    negatives: float = 0.0            # probability per frame of one more image: a background alone, no labels
     seed: int = 0
 
     def __post_init__(self):
@@ -77,6 +80,8 @@ class DatasetOptions:
             raise ParameterError("realism", self.realism, "float in [0, 1]")
         if not (0.0 <= self.min_coverage <= 1.0):
             raise ParameterError("min_coverage", self.min_coverage, "float in [0, 1]")
+        if not (0.0 <= self.negatives <= 1.0):
+            raise ParameterError("negatives", self.negatives, "float in [0, 1]")
 
 
 # --------------------------------------------------------------------------- labels
@@ -222,8 +227,54 @@ def frame_image(frame: Frame, width: int) -> np.ndarray:
     return cv2.resize(img, (width, h), interpolation=cv2.INTER_AREA) if img.shape[1] != width else img
 
 
+def yolo_label_file(image: Path) -> Path | None:
+    """The YOLO label file of ``.../images/X.jpg`` (``.../labels/X.txt``), where there is one."""
+    image = Path(image)
+    parts = image.parts
+    if "images" not in parts:
+        return None
+    i = len(parts) - 1 - parts[::-1].index("images")
+    lab = Path(*parts[:i], "labels", *parts[i + 1:]).with_suffix(".txt")
+    return lab if lab.is_file() else None
+
+
+def paint_out_labels(img: np.ndarray, label_file: Path, grow: float = 0.15) -> tuple[np.ndarray, int]:
+    """``img`` with every box of its YOLO ``label_file`` (grown by ``grow`` of its size on each side)
+    filled from its surroundings (``cv2.inpaint``, Telea): a labelled photo made a background, with
+    no labelled object left in it to teach the detector that berries are background. Returns
+    (image, boxes painted out)."""
+    H, W = img.shape[:2]
+    mask = np.zeros((H, W), np.uint8)
+    n = 0
+    for ln in Path(label_file).read_text().splitlines():
+        v = ln.split()
+        if len(v) < 5:
+            continue
+        x, y, w, h = (float(t) for t in v[1:5])
+        w, h = w * (1 + 2 * grow) * W, h * (1 + 2 * grow) * H
+        x0, y0 = int(np.floor(x * W - w / 2)), int(np.floor(y * H - h / 2))
+        cv2.rectangle(mask, (max(0, x0), max(0, y0)), (min(W - 1, int(np.ceil(x0 + w))),
+                                                        min(H - 1, int(np.ceil(y0 + h)))), 255, -1)
+        n += 1
+    if n == 0:
+        return img, 0
+    # inpainting works at a reduced size (its cost grows with the area filled); the fill is smooth anyway
+    s = max(1, int(max(H, W) // 160))
+    small = cv2.resize(img, (W // s, H // s), interpolation=cv2.INTER_AREA) if s > 1 else img
+    msmall = cv2.resize(mask, (small.shape[1], small.shape[0]), interpolation=cv2.INTER_NEAREST) if s > 1 else mask
+    fill = cv2.inpaint(small, msmall, 5, cv2.INPAINT_TELEA)
+    if s > 1:
+        fill = cv2.resize(fill, (W, H), interpolation=cv2.INTER_LINEAR)
+    out = img.copy()
+    out[mask > 0] = fill[mask > 0]
+    return out, n
+
+
 def load_backgrounds(paths, width: int, ingest_params, max_per_bag: int = 50) -> list[np.ndarray]:
-    """Background images at ``width`` wide: the colour frames of bags, and image files (or folders of them)."""
+    """Background images at ``width`` wide: the colour frames of bags, and image files (or folders of
+    them). An image with a YOLO label file (``.../images/X.jpg`` and ``.../labels/X.txt``, e.g. a
+    hand-labelled training split of real photos) has its labelled objects painted out
+    (:func:`paint_out_labels`), so that a real photo's soil, bark, leaves and sky can be background."""
     from ..bag.reader import FrameReader
 
     out = []
@@ -237,12 +288,19 @@ def load_backgrounds(paths, width: int, ingest_params, max_per_bag: int = 50) ->
         else:
             files = None
         if files is not None:
+            painted = 0
             for f in files:
                 img = cv2.imread(str(f), cv2.IMREAD_COLOR)
                 if img is None:
                     raise GrapeYieldError(f"background image {f} cannot be read")
+                lab = yolo_label_file(f)
+                if lab is not None:
+                    img, k = paint_out_labels(img, lab)
+                    painted += k
                 h = int(round(width * img.shape[0] / img.shape[1]))
                 out.append(cv2.resize(img, (width, h), interpolation=cv2.INTER_AREA))
+            if painted:
+                log.info("%s: painted out the %d labelled objects of its YOLO label files", p, painted)
             continue
         n = 0
         for frame in FrameReader(p, params=ingest_params):
@@ -345,6 +403,7 @@ def make_dataset(lab_bags, backgrounds, out_dir, params: PipelineParams | None =
             (tmp / "images" / s).mkdir(parents=True)
             (tmp / "labels" / s).mkdir(parents=True)
         per_bag, frames = [], []
+        negatives = {"train": 0, "val": 0, "test": 0}
         for bag, name in zip(bags, names):
             split = splits[name]
             truth = _truth_for(bag)
@@ -379,6 +438,15 @@ def make_dataset(lab_bags, backgrounds, out_dir, params: PipelineParams | None =
                     written.append((split, stem))
                 frames.append({"bunch": name, "frame": i, "coverage": label_coverage(boxes, mask), "boxes": len(boxes),
                                "files": written, "truth": frame_truth})
+                if options.negatives > 0 and bgs and rng.random() < options.negatives:
+                    # a background alone (soil, bark, leaves, sky) with an empty label file: no berry there
+                    im = random_background(bgs, rng, W, H)
+                    if rng.random() < options.realism:
+                        im = camera_realism(im, rng)
+                    stem = f"{name}_f{i:04d}_neg"
+                    cv2.imwrite(str(tmp / "images" / split / f"{stem}.jpg"), im, [cv2.IMWRITE_JPEG_QUALITY, 95])
+                    (tmp / "labels" / split / f"{stem}.txt").write_text("")
+                    negatives[split] += 1
                 bag_frames += 1
                 bag_boxes += len(boxes)
                 if progress is not None:
@@ -403,11 +471,13 @@ def make_dataset(lab_bags, backgrounds, out_dir, params: PipelineParams | None =
             "# written by grape-yield make-dataset (unsupervised: labels from depth berries)\n"
             f"path: {out_dir.resolve()}\ntrain: images/train\nval: images/val\ntest: images/test\n"
             f"nc: {len(CLASS_NAMES)}\nnames:\n" + "".join(f"  {i}: {n}\n" for i, n in enumerate(CLASS_NAMES)))
+        for split, k in negatives.items():
+            n_img[split] += k
         n_real = add_real_training(real_train, tmp, options.bunch_margin_px) if real_train else 0
         n_img["train"] += n_real
         cov = np.array([f["coverage"] for f in frames], float)
         report = {
-            "images": n_img, "berry_boxes": n_box, "bags": per_bag,
+            "images": n_img, "background_only_images": negatives, "berry_boxes": n_box, "bags": per_bag,
             "real_training": {"dirs": [str(d) for d in real_train], "images": n_real},
             "label_coverage": {"median": float(np.nanmedian(cov)) if np.any(np.isfinite(cov)) else None,
                                "dropped_frames": [f"{f['bunch']}:{f['frame']}" for f in dropped]},
