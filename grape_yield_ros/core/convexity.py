@@ -263,10 +263,10 @@ def _first_order(mom, d, min_support, x0, y0, need, out):
 def _curvatures(stack, level, sig_level, sig_n, inv_f, steps):
     """:func:`_curvatures_rows` over the whole map, the upper half of the rows on the worker thread."""
     L, H, W = stack.shape
-    out = tuple(np.full((H, W), np.nan, np.float32) for _ in range(5))
+    out = tuple(np.empty((H, W), np.float32) for _ in range(5))     # every pixel is written (NaN or a value)
     mid = H // 2
-    job = worker_pool().submit(_curvatures_rows, stack, level, sig_level, sig_n, inv_f, steps, 1, mid, *out)
-    _curvatures_rows(stack, level, sig_level, sig_n, inv_f, steps, mid, H - 1, *out)
+    job = worker_pool().submit(_curvatures_rows, stack, level, sig_level, sig_n, inv_f, steps, 0, mid, *out)
+    _curvatures_rows(stack, level, sig_level, sig_n, inv_f, steps, mid, H, *out)
     job.result()
     return out
 
@@ -274,7 +274,7 @@ def _curvatures(stack, level, sig_level, sig_n, inv_f, steps):
 @numba.njit(cache=True, nogil=True)
 def _curvatures_rows(stack, level, sig_level, sig_n, inv_f, steps, y_lo, y_hi, kmin, kmean, P, Q, KN):
     """Rows y_lo..y_hi-1: per pixel, from its level's smoothed map, written to (kmin, kmean, p, q, knoise)
-    float32 (H, W) (left NaN where undefined).
+    float32 (H, W) (NaN where undefined: every pixel of the rows is written).
 
     Central differences with the level's step ``steps[l]`` px.
 
@@ -284,10 +284,16 @@ def _curvatures_rows(stack, level, sig_level, sig_n, inv_f, steps, y_lo, y_hi, k
     smoothing (0.244 sigma_n / sigma^3 per px^2 for a Gaussian), over the pitch squared.
     """
     L, H, W = stack.shape
-    for y in range(max(1, y_lo), min(H - 1, y_hi)):
-        for x in range(1, W - 1):
+    nan = np.float32(np.nan)
+    for y in range(max(0, y_lo), min(H, y_hi)):
+        for x in range(W):
+            kmin[y, x] = nan
+            kmean[y, x] = nan
+            P[y, x] = nan
+            Q[y, x] = nan
+            KN[y, x] = nan
             l = level[y, x]
-            if l < 0:
+            if l < 0 or y == 0 or x == 0 or y == H - 1 or x == W - 1:
                 continue
             h = steps[l]
             if y - h < 0 or y + h >= H or x - h < 0 or x + h >= W:
@@ -443,7 +449,10 @@ def curvature_maps(depth_m: np.ndarray, focal_px: float, radius_m: float, *, sig
     zb[0] = min(zb[0], radius_m * focal_px / max(min_radius_px, 1e-6))
     lev, count, box = _levels(cut, zb.astype(np.float32))
     used = [int(l) for l in np.flatnonzero(count >= min_level_pixels)]
-    level = np.full((H, W), -1, np.int8)
+    # each pixel's index into the stack of used levels (-1: none): one table look-up (lut[-1] is -1)
+    lut = np.full(nlev + 1, -1, np.int8)
+    lut[used] = np.arange(len(used))
+    level = lut[lev]
     # the noise map (independent of the smoothing) is made on a second core meanwhile (numba nogil)
     noise = worker_pool().submit(local_noise, cut)
     moments = _split4(cut)
@@ -455,7 +464,6 @@ def curvature_maps(depth_m: np.ndarray, focal_px: float, radius_m: float, *, sig
     for i, l in enumerate(used):
         sig[i] = max(sigma_radii * _R0_PX * _LEVEL_STEP ** l, min_sigma_px)
         steps[i] = max(1, int(round(step_sigmas * sig[i])))
-        level[lev == l] = i
         # with a stencil step h > 1 the map is smoothed less (step_sigmas * sigma): the curvature
         # is still taken over the scale sigma, and the band along a silhouette or an occlusion
         # where a one-sided window biases the smoothed surface is half as wide
