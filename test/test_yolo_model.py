@@ -36,7 +36,8 @@ def test_shipped_model_and_its_metadata(detector):
     metrics = json.loads(meta["grape_yield.metrics"])
     assert metrics["metrics/mAP50(B)"] > 0.5            # validation on its own (pseudo-labelled) split
     training = json.loads(meta["grape_yield.training"])
-    assert training["options"]["model"] == "yolo11n.yaml" and training["epochs_done"] >= 1
+    # from the architecture yaml, or fine-tuned from a checkpoint this project made: never downloaded weights
+    assert training["options"]["model"].endswith(("yolo11n.yaml", "yolo_berries.pt")) and training["epochs_done"] >= 1
     assert 10 < detector.berry_px < 60
 
 
