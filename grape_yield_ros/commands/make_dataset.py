@@ -10,7 +10,7 @@ def add_arguments(p):
     p.add_argument("--backgrounds", nargs="+", required=True, metavar="BG",
                    help="background sources: bags (their colour frames), images, or folders of images; an "
                         "image with a YOLO label file (.../images/X.jpg, .../labels/X.txt) has its labelled "
-                        "objects painted out first")
+                        "objects painted out first (never give a split you evaluate on)")
     p.add_argument("-o", "--out", required=True, metavar="DIR", help="new YOLO dataset directory")
     p.add_argument("--params-file", metavar="YAML", help="ROS --params-file with stage parameters")
     p.add_argument("--max-depth-m", type=float, default=0.3, help="depth cut (paper s.4.1.1: 0.3 m)")
