@@ -63,13 +63,15 @@ def test_graph_in_processes_gives_the_berries_of_process(tmp_path, dds_env):
     procs = _graph(dds_env)
     try:
         rec = tmp_path / "graph.mcap"
+        # --discovery 5: seven node processes starting at once on 2 cores may still be matching their own
+        # topics 2 s after the graph looks up (a frame lost at `yield` was seen twice in ~25 runs)
         r = subprocess.run([sys.executable, "-m", "grape_yield_ros.cli", "replay", str(BAG), "--rate", "2",
-                            "--record", str(rec), "--wait", "60"], env=dds_env, capture_output=True, text=True,
-                           timeout=180)
-        assert r.returncode == 0, r.stderr
-        assert "5 of 5 frames answered" in r.stderr, r.stderr
+                            "--record", str(rec), "--wait", "60", "--discovery", "5"], env=dds_env,
+                           capture_output=True, text=True, timeout=180)
     finally:
         codes, logs = _stop(procs)
+    # on a failure, the nodes' own logs say which stage lost what
+    assert r.returncode == 0 and "5 of 5 frames answered" in r.stderr, (r.stderr, logs)
     for n, log in logs.items():
         assert "Traceback" not in log, (n, log)
     # a node that had to be killed wrote its threads' stacks after its start-up lines: all of it
