@@ -64,7 +64,7 @@ def test_graph_in_processes_gives_the_berries_of_process(tmp_path, dds_env):
     try:
         rec = tmp_path / "graph.mcap"
         # --discovery 5: seven node processes starting at once on 2 cores may still be matching their own
-        # topics 2 s after the graph looks up (a frame lost at `yield` was seen twice in ~25 runs)
+        # topics 2 s after the graph looks up
         r = subprocess.run([sys.executable, "-m", "grape_yield_ros.cli", "replay", str(BAG), "--rate", "2",
                             "--record", str(rec), "--wait", "60", "--discovery", "5"], env=dds_env,
                            capture_output=True, text=True, timeout=180)
