@@ -27,6 +27,13 @@ def label_path(image: Path) -> Path:
     return image.with_suffix(".txt")
 
 
+def yolo_rows(label_file: Path) -> np.ndarray:
+    """(N, 4) ``cx cy w h`` of a YOLO label file's boxes, normalised to the image (class left out)."""
+    rows = [list(map(float, line.split()[1:5])) for line in Path(label_file).read_text().splitlines()
+            if len(line.split()) >= 5]
+    return np.asarray(rows, float).reshape(-1, 4)
+
+
 def read_labels(image: Path) -> np.ndarray:
     """(N, 4) xyxy pixel boxes of an image's YOLO label file (empty if none)."""
     import cv2
@@ -38,10 +45,9 @@ def read_labels(image: Path) -> np.ndarray:
     h, w = img.shape[:2]
     if not lp.is_file():
         return np.zeros((0, 4))
-    rows = [list(map(float, line.split()[1:5])) for line in lp.read_text().splitlines() if len(line.split()) >= 5]
-    if not rows:
+    b = yolo_rows(lp)
+    if not len(b):
         return np.zeros((0, 4))
-    b = np.asarray(rows)
     return np.column_stack([(b[:, 0] - b[:, 2] / 2) * w, (b[:, 1] - b[:, 3] / 2) * h,
                             (b[:, 0] + b[:, 2] / 2) * w, (b[:, 1] + b[:, 3] / 2) * h])
 

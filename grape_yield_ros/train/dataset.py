@@ -44,6 +44,7 @@ from ..core.pipeline import RegistrationCache
 from ..core.registration import Registration
 from ..core.types import Frame
 from ..errors import GrapeYieldError, ParameterError
+from ..evaluate_boxes import label_path, yolo_rows
 
 log = logging.getLogger("grape_yield_ros.train.dataset")
 
@@ -227,17 +228,6 @@ def frame_image(frame: Frame, width: int) -> np.ndarray:
     return cv2.resize(img, (width, h), interpolation=cv2.INTER_AREA) if img.shape[1] != width else img
 
 
-def yolo_label_file(image: Path) -> Path | None:
-    """The YOLO label file of ``.../images/X.jpg`` (``.../labels/X.txt``), where there is one."""
-    image = Path(image)
-    parts = image.parts
-    if "images" not in parts:
-        return None
-    i = len(parts) - 1 - parts[::-1].index("images")
-    lab = Path(*parts[:i], "labels", *parts[i + 1:]).with_suffix(".txt")
-    return lab if lab.is_file() else None
-
-
 def paint_out_labels(img: np.ndarray, label_file: Path, grow: float = 0.15) -> tuple[np.ndarray, int]:
     """``img`` with every box of its YOLO ``label_file`` (grown by ``grow`` of its size on each side)
     filled from its surroundings (``cv2.inpaint``, Telea): a labelled photo made a background, with
@@ -246,11 +236,7 @@ def paint_out_labels(img: np.ndarray, label_file: Path, grow: float = 0.15) -> t
     H, W = img.shape[:2]
     mask = np.zeros((H, W), np.uint8)
     n = 0
-    for ln in Path(label_file).read_text().splitlines():
-        v = ln.split()
-        if len(v) < 5:
-            continue
-        x, y, w, h = (float(t) for t in v[1:5])
+    for x, y, w, h in yolo_rows(label_file):
         w, h = w * (1 + 2 * grow) * W, h * (1 + 2 * grow) * H
         x0, y0 = int(np.floor(x * W - w / 2)), int(np.floor(y * H - h / 2))
         cv2.rectangle(mask, (max(0, x0), max(0, y0)), (min(W - 1, int(np.ceil(x0 + w))),
@@ -293,8 +279,8 @@ def load_backgrounds(paths, width: int, ingest_params, max_per_bag: int = 50) ->
                 img = cv2.imread(str(f), cv2.IMREAD_COLOR)
                 if img is None:
                     raise GrapeYieldError(f"background image {f} cannot be read")
-                lab = yolo_label_file(f)
-                if lab is not None:
+                lab = label_path(f)       # .../images/X.jpg -> .../labels/X.txt
+                if "images" in f.parts and lab.is_file():
                     img, k = paint_out_labels(img, lab)
                     painted += k
                 h = int(round(width * img.shape[0] / img.shape[1]))
