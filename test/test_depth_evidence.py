@@ -10,7 +10,7 @@ import pytest
 
 from grape_yield_ros.core.depth_berries import DepthBerryDetector
 from grape_yield_ros.core.convexity import correlation_ratio
-from grape_yield_ros.core.depth_evidence import noise_scales, sphere_evidence, sphere_fits
+from grape_yield_ros.core.depth_evidence import immerkaer_gain, noise_model, sphere_evidence, sphere_fits
 from grape_yield_ros.core.params import PipelineParams
 from grape_yield_ros.core.types import Calibration, CameraModel
 from grape_yield_ros.sim.sensor import correlated_normal
@@ -76,15 +76,71 @@ def test_correlation_ratio_tells_correlated_noise_from_white_and_from_berries():
 @pytest.mark.parametrize("corr", [0.0, 1.0, 2.0])
 def test_the_evidence_on_pure_noise_is_a_unit_z_score_whatever_the_correlation(corr):
     d = _noisy(plane(0.4, 0.2, -0.1), 2.0, corr, seed=3)
-    edges, scales = noise_scales(d, R, F, 0.5 * R, 1.0 * R)
+    model = noise_model(d, R)
     rng = np.random.default_rng(1)
     us, vs = rng.uniform(40, W - 40, 300), rng.uniform(40, H - 40, 300)
     zc = d[vs.astype(int), us.astype(int)] + R
-    z = sphere_evidence(d, us, vs, zc, R, F, edges, scales, 0.5 * R, 1.0 * R)
+    z = sphere_evidence(d, us, vs, zc, R, F, model, 0.5 * R, 1.0 * R)
     z = z[np.isfinite(z)]
     assert z.size > 250
     assert abs(np.mean(z)) < 0.3
     assert 0.75 < np.std(z) < 1.3, np.std(z)
+
+
+@pytest.mark.parametrize("corr, lo, hi", [(0.5, 0.8, 1.4), (1.0, 0.85, 1.15), (2.0, 0.85, 1.15)])
+def test_the_noise_model_reads_the_correlation_and_the_level_and_a_bunch_does_not_fool_it(corr, lo, hi):
+    """On a plane and on a bunch of berries alike (the operator is blind to quadrics), the model
+    recovers the noise's per-pixel std and its correlation scale (at 0.5 px less well: the
+    quantisation's white part, 0.29 mm for 1 mm steps, is then hard to tell from it)."""
+    bunch, _ = _bunch(0.3)
+    for surface in (plane(0.3, 0.2, -0.1), bunch):
+        m = noise_model(_noisy(surface, 2.0, corr, seed=7), R)
+        b = m.band(0.3 + R)
+        assert corr * lo < m.sigma_px[b] < corr * hi
+        std = np.sqrt(m.white[b] + m.corr[b])
+        want = np.sqrt(2e-3 ** 2 + 1e-6 / 12)
+        assert want * 0.9 < std < want * 1.25    # the berries' rims may add a little: never less
+    white = noise_model(_noisy(plane(0.3, 0.2, -0.1), 2.0, 0.0, seed=7), R)
+    assert white.corr[white.band(0.3 + R)] < 0.1 * white.white[white.band(0.3 + R)]
+
+
+def test_the_noise_model_holds_on_a_map_full_of_holes():
+    """Where few pixels have every spacing's taps valid (a fifth of the pixels invalid: almost no
+    9x9 window is whole), each spacing is read where its own taps are; the model is not lost (a
+    frame without one would skip the evidence and keep the fine-scale tests' false berries)."""
+    d = _noisy(plane(0.3, 0.2, -0.1), 2.0, 1.0, seed=8)
+    d[np.random.default_rng(9).random(d.shape) < 0.2] = np.nan
+    m = noise_model(d, R)
+    assert m is not None
+    b = m.band(0.3 + R)
+    assert 0.85 < m.sigma_px[b] < 1.15
+    assert 1.8e-3 < np.sqrt(m.white[b] + m.corr[b]) < 2.5e-3
+
+
+def test_immerkaer_gain_matches_the_operator_on_correlated_noise():
+    rng = np.random.default_rng(2)
+    n = correlated_normal(rng, (400, 400), 1.5)
+    for s in (1, 3):
+        t = n[:, :-2 * s] - 2 * n[:, s:-s] + n[:, 2 * s:]
+        op = t[:-2 * s] - 2 * t[s:-s] + t[2 * s:]
+        assert np.var(op) / 36.0 == pytest.approx(immerkaer_gain(s, 1.5), rel=0.1)
+
+
+def test_the_fits_variance_under_correlated_noise_matches_monte_carlo():
+    """Column 4 of sphere_fits: the variance of beta (in white-noise units) under unit noise
+    correlated over sigma px, against the spread of beta over many noise draws."""
+    rng = np.random.default_rng(4)
+    r, st = 9.0, 1
+    us, vs = np.array([CX]), np.array([CY])
+    q = sphere_fits(plane(0.3).astype(np.float32), us, vs, np.array([0.3 + R]), np.array([r]), R, 0.5 * R, R,
+                    np.array([st]), np.array([1.0]))[0, 4]
+    betas = [sphere_fits((plane(0.3) + 1e-3 * correlated_normal(rng, (H, W), 1.0)).astype(np.float32), us, vs,
+                         np.array([0.3 + R]), np.array([r]), R, 0.5 * R, R, np.array([st]))[0, 0]
+             for _ in range(300)]
+    assert np.var(betas) / 1e-6 == pytest.approx(q, rel=0.2)
+    assert q > 3.0                 # correlated noise: far more than white noise's 1
+    assert sphere_fits(plane(0.3).astype(np.float32), us, vs, np.array([0.3 + R]), np.array([r]), R, 0.5 * R, R,
+                       np.array([st]))[0, 4] == 1.0
 
 
 @pytest.mark.parametrize("z0, sigma_mm", [(0.55, 1.0), (0.55, 2.0), (0.3, 1.0), (0.3, 2.0)])
@@ -96,12 +152,15 @@ def test_correlated_noise_on_a_flat_leaf_gives_no_berries(z0, sigma_mm):
         assert len(_kept(_detector(convex_min_evidence=0.0), d)) > 50
 
 
-def test_berries_in_correlated_noise_are_found_and_nothing_else():
-    d, cs = _bunch(0.3)
-    k = _kept(_detector(), _noisy(d, 1.0, 1.0, seed=2))
+@pytest.mark.parametrize("z0, corr_px", [(0.3, 1.0), (0.3, 2.0), (0.2, 1.0)])
+def test_berries_in_correlated_noise_are_found_and_nothing_else(z0, corr_px):
+    """A bunch that fills its depth band: the noise must be read from the noise, not from the
+    creases between its berries (which once made most of them fail the evidence)."""
+    d, cs = _bunch(z0)
+    k = _kept(_detector(), _noisy(d, 1.0, corr_px, seed=2))
     centres = k.points_d + R * k.points_d / np.linalg.norm(k.points_d, axis=1, keepdims=True)
     dist = np.linalg.norm(centres[:, None, :] - cs[None], axis=2).min(axis=1)
-    assert np.count_nonzero(dist < R) >= 0.5 * len(cs)
+    assert np.count_nonzero(dist < R) >= (0.8 if (z0, corr_px) == (0.3, 1.0) else 0.7) * len(cs)
     assert np.count_nonzero(dist >= R) <= 2
 
 

@@ -77,7 +77,7 @@ import cv2
 import numba
 import numpy as np
 
-from .depth_evidence import noise_scales, sphere_evidence
+from .depth_evidence import immerkaer_at as _immerkaer_at, noise_model, sphere_evidence
 
 #: smallest level's expected berry radius in px, and the ratio between levels
 _R0_PX = 3.0
@@ -572,16 +572,6 @@ def _immerkaer_pairs(d, stride, dilation):
     return a1[:n], ak[:n]
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _immerkaer_at(d, y, x, s):
-    """|Immerkaer's operator| at one pixel, taps ``s`` px apart (inside the image), as
-    :func:`_immerkaer` sums it (rows first, float32); NaN where a tap is."""
-    t0 = d[y - s, x - s] - np.float32(2.0) * d[y - s, x] + d[y - s, x + s]
-    t1 = d[y, x - s] - np.float32(2.0) * d[y, x] + d[y, x + s]
-    t2 = d[y + s, x - s] - np.float32(2.0) * d[y + s, x] + d[y + s, x + s]
-    return abs(t0 - np.float32(2.0) * t1 + t2)
-
-
 def block_noise(depth_m: np.ndarray, block_px: int = 8) -> np.ndarray:
     """(H, W) float32 robust depth noise estimate (m) that occlusion steps and surface shape do
     not inflate: Immerkaer's operator (the product of the two 1-D second differences, 3x3; it
@@ -884,8 +874,7 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
     bands = None
     if min_evidence > 0 and correlation_ratio(cut) >= evidence_min_ratio:
         # the noise is spatially correlated: the noise of a berry-sized fit, measured (depth_evidence)
-        bands = noise_scales(cut, radius_m, f, occluder_radii * radius_m, evidence_behind_radii * radius_m,
-                             min_radius_px)
+        bands = noise_model(cut, radius_m)
     kmin_sig, base = _significant(kmin, kmean, knoise, np.float32(noise_sigmas),
                                   np.float32(min_curvature_ratio / radius_m), np.float32(max_curvature_ratio / radius_m))
     use_rays = rays is not None
@@ -918,7 +907,7 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
             occ = _occluded_fraction(d, c[small], float(radius_m), float(fx), float(fy), float(cx), float(cy),
                                      float(occluder_radii * radius_m), rays_a, use_rays)
             ok[small[occ >= occluded_fraction]] = True
-        if bands is not None and bands[1].size and ok.any():
+        if bands is not None and ok.any():
             # the whole berry's depth must show a sphere's relief, significant for the noise the frame
             # shows at that scale (depth_evidence); one partly hidden behind something nearer, less so
             cand = np.flatnonzero(ok)
@@ -926,7 +915,7 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
             with np.errstate(invalid="ignore", divide="ignore"):
                 uu = fx * cc[:, 0] / cc[:, 2] + cx
                 vv = fy * cc[:, 1] / cc[:, 2] + cy
-            ev = sphere_evidence(cut, uu, vv, cc[:, 2], radius_m, f, bands[0], bands[1], occluder_radii * radius_m,
+            ev = sphere_evidence(cut, uu, vv, cc[:, 2], radius_m, f, bands, occluder_radii * radius_m,
                                  evidence_behind_radii * radius_m)
             need = np.full(cand.size, float(min_evidence))
             # only where the evidence lies between the two bars does the occlusion decide

@@ -15,27 +15,28 @@ occluder nearer than its apex by ``occ_tol``, not background farther than its ce
 ``h = R (1 - sqrt(1 - rho^2))`` the relief of a sphere of radius R (``beta = 1`` on the
 sphere, 0 on any plane: a leaf, whatever its tilt) and ``t`` the polar angle.
 
-The noise of ``beta`` is measured, not modelled. A sphere is umbilic: its relief has no
-quadrupolar part (``g1 = g2 = 0``), while noise gives ``g1, g2`` as much as ``beta``, white or
-correlated, whatever its spectrum. So the same fit at a lattice of points over the frame, per
-depth band (the noise grows with range), gives the scale from the lower quartile of
-``|(g1, g2)|`` (creases and canes, which do have a quadrupolar relief, fall in the upper
-quartiles), and the evidence is ``beta`` over that scale: a z-score whose null distribution
-does not depend on the sensor.
+The noise of ``beta`` comes from the frame (:func:`noise_model`). Immerkaer's operator (the
+product of two 1-D second differences) is zero on any quadric, and with taps 1 to 4 px apart it
+spans at most 9 px, so a berry's or a leaf's shape barely reaches it: it reads the noise alone,
+and how its variance grows with the taps' spacing says how the noise is correlated. Per depth
+band (the noise grows with range) those variances fit a white part (quantisation, shot noise)
+plus a part correlated over a Gaussian. ``beta``'s variance under that noise is then computed for
+each candidate's own pixels (``w^T C w`` with ``w`` the fit's weights), so the evidence is a
+z-score whether the noise is white or correlated. (An earlier version took the scale from the
+fit's quadrupolar part at a lattice of points over the frame; where a band was all bunch, the
+creases between berries inflated it several-fold and most berries failed the test.)
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numba
 import numpy as np
 
-#: quartile used for the noise scale, and that quantile of a Rayleigh distribution of scale 1
-_Q = 0.25
-_RAYLEIGH_Q = float(np.sqrt(-2.0 * np.log(1.0 - _Q)))
-
 
 @numba.njit(cache=True, nogil=True)
-def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps):
+def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps, corr_px=None):
     """Least-squares fit of ``depth ~ c + p x + q y + beta h + g1 h cos 2t + g2 h sin 2t`` over each
     candidate's own pixels: ``h = R (1 - sqrt(1 - rho^2))`` the relief of a sphere of radius R
     (``beta = 1``; 0 on any plane), ``t`` the polar angle, so that ``g1, g2`` are the relief's
@@ -44,12 +45,15 @@ def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps):
     ``zc[i] - R`` by more than ``occ_tol`` (an occluder) or farther than its centre by more than
     ``behind_tol`` (background) left out; a lattice of ``steps[i]`` px.
 
-    Returns (n, 4): beta, g1, g2 in units of their own white-noise std (so that with white noise
-    of std s each is N(0, s^2) apart from the signal: metres) and the own share of the disk; NaN
-    rows with fewer than 12 own pixels or a singular fit."""
+    Returns (n, 5): beta, g1, g2 in units of their own white-noise std (so that with white noise
+    of std s each is N(0, s^2) apart from the signal: metres), the own share of the disk, and the
+    variance of that beta under unit-variance noise correlated as ``exp(-d^2 / (4 corr_px[i]^2))``
+    (``d`` in px; 1 on white noise, or where ``corr_px`` is None or <= 0); NaN rows with fewer than
+    12 own pixels or a singular fit."""
     H, W = depth.shape
     n = us.shape[0]
-    out = np.full((n, 4), np.nan)
+    out = np.full((n, 5), np.nan)
+    w3 = np.zeros(6)
     M = np.zeros((6, 6))
     L = np.zeros((6, 6))
     b = np.zeros(6)
@@ -71,6 +75,8 @@ def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps):
         apex = zc[i] - radius_m
         M[:, :] = 0.0
         b[:] = 0.0
+        G = 2 * kr + 1
+        basis = np.zeros((G, G, 6))         # each own point's v (zero elsewhere), for the correlated variance
         n_own = 0
         n_disk = 0
         for jy in range(-kr, kr + 1):
@@ -98,6 +104,7 @@ def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps):
                 v[5] = hr * 2.0 * dx * dy
                 for a in range(6):
                     b[a] += v[a] * (z - zc[i])
+                    basis[jy + kr, jx + kr, a] = v[a]
                     for c in range(a, 6):
                         M[a, c] += v[a] * v[c]
                 n_own += 1
@@ -112,13 +119,57 @@ def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps):
             e[a] = 1.0
             _chol_solve6(L, e, col)
             minv[a] = col[a]                 # the diagonal of M^-1
+            if a == 3:
+                w3[:] = col                  # beta's row of M^-1
         if not (minv[3] > 0 and minv[4] > 0 and minv[5] > 0):
             continue
         out[i, 0] = coef[3] / np.sqrt(minv[3])
         out[i, 1] = coef[4] / np.sqrt(minv[4])
         out[i, 2] = coef[5] / np.sqrt(minv[5])
         out[i, 3] = n_own / max(n_disk, 1)
+        sc = 0.0 if corr_px is None else corr_px[i]
+        out[i, 4] = 1.0
+        if sc > 0:
+            out[i, 4] = _correlated_variance(basis, w3, st, sc) / minv[3]
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _correlated_variance(basis, w3, st, sc):
+    """``w^T P w`` for :func:`sphere_fits`' beta weights ``w_k = v_k . w3`` over one candidate's own
+    lattice points (``basis`` (G, G, 6): each point's v on the lattice grid, 0 where not its own)
+    and ``P`` the correlation ``exp(-d^2 / (4 sc^2))`` between points ``st`` px apart per grid
+    step: a separable Gaussian, so two 1-D passes over the grid."""
+    G = basis.shape[0]
+    wg = np.zeros((G, G))
+    for y in range(G):
+        for x in range(G):
+            s = 0.0
+            for a in range(6):
+                s += basis[y, x, a] * w3[a]
+            wg[y, x] = s
+    m = min(G - 1, int(6.0 * sc / st) + 1)
+    g = np.empty(2 * m + 1)
+    for k in range(-m, m + 1):
+        g[k + m] = np.exp(-(st * k) ** 2 / (4.0 * sc * sc))
+    t = np.zeros((G, G))
+    for y in range(G):
+        for x in range(G):
+            s = 0.0
+            for k in range(max(-m, -x), min(m, G - 1 - x) + 1):
+                s += g[k + m] * wg[y, x + k]
+            t[y, x] = s
+    q = 0.0
+    for y in range(G):
+        for x in range(G):
+            w = wg[y, x]
+            if w == 0.0:
+                continue
+            s = 0.0
+            for k in range(max(-m, -y), min(m, G - 1 - y) + 1):
+                s += g[k + m] * t[y + k, x]
+            q += w * s
+    return q
 
 
 @numba.njit(cache=True, nogil=True)
@@ -157,83 +208,223 @@ def _chol_solve6(L, b, x):
         x[i] = s / L[i, i]
 
 
-def _fits(depth, us, vs, zc, radius_m, focal_px, occ_tol, behind_tol, points_per_radius):
+def _fits(depth, us, vs, zc, radius_m, focal_px, occ_tol, behind_tol, points_per_radius, corr_px=None):
     """:func:`sphere_fits` at the prior radius's projection, about ``points_per_radius`` lattice
     points across each radius."""
     r = radius_m * focal_px / zc
     return sphere_fits(depth, us, vs, zc, r, float(radius_m), float(occ_tol), float(behind_tol),
-                       np.maximum(1, np.floor(r / points_per_radius)).astype(np.int64))
+                       np.maximum(1, np.floor(r / points_per_radius)).astype(np.int64),
+                       None if corr_px is None else np.ascontiguousarray(corr_px, np.float64))
 
 
-def _lattice(valid: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """About ``n`` pixels of ``valid`` on a regular lattice (columns, rows as float64)."""
-    H, W = valid.shape
-    cnt = int(np.count_nonzero(valid))
-    if cnt == 0:
-        return np.zeros(0), np.zeros(0)
-    step = max(1, int(np.sqrt(cnt / max(n, 1))))
-    sub = valid[step // 2::step, step // 2::step]
-    ys, xs = np.nonzero(sub)
-    return (xs * step + step // 2).astype(np.float64), (ys * step + step // 2).astype(np.float64)
-
-
-#: depth bands of the noise scale: ratio between band edges
+#: depth bands of the noise model: ratio between band edges
 BAND_RATIO = 1.25
+#: the taps' spacings (px) of Immerkaer's operator that sample the noise's spatial correlation
+DILATIONS = (1, 2, 3, 4)
+#: correlation scales tried (px; 0: white); the largest is about what four-pixel taps still resolve
+_SIGMAS = np.concatenate([[0.0], np.geomspace(0.2, 3.0, 40)])
+#: the noise variance is the mean square of the smaller ``_TRIM`` of |operator| (rims and steps fall
+#: above it; a quantised, smooth surface reads 0 at most pixels, which rules out a median or the
+#: smaller half), over that mean for x ~ N(0, 1): ``1 - 2 q phi(q) / _TRIM``, q the quantile of |x|
+_TRIM = 0.9
+_TRIM_Q = 1.6448536269514722
+_TRIM_VAR = float(1.0 - 2.0 * _TRIM_Q * np.exp(-0.5 * _TRIM_Q ** 2) / np.sqrt(2.0 * np.pi) / _TRIM)
 
 
-def noise_scales(depth: np.ndarray, radius_m: float, focal_px: float, occ_tol: float, behind_tol: float,
-                 min_radius_px: float = 0.0, samples: int = 400, points_per_radius: float = 6.0,
-                 min_samples: int = 15) -> tuple[np.ndarray, np.ndarray]:
-    """The noise std of the sphere fit's coefficients (m, in the units :func:`sphere_fits` gives
-    them) by depth band: ``(band edges (m, increasing), scale per band)``, from the Rayleigh
-    scale of the deviatoric ``|(g1, g2)|`` (its lower quartile) over a lattice of points of the
-    map (berries, leaves, canes alike: a berry is umbilic, so its own relief does not count;
-    creases and canes, which are not, fall in the upper quartiles). A band with fewer than
-    ``min_samples`` fits takes its nearest neighbour's scale; none at all: empty arrays."""
-    valid = np.isfinite(depth)
-    if min_radius_px > 0:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            valid &= radius_m * focal_px / depth >= min_radius_px
-    us, vs = _lattice(valid, samples)
-    if us.size < min_samples:
-        return np.zeros(0), np.zeros(0)
-    zc = depth[vs.astype(np.int64), us.astype(np.int64)].astype(np.float64) + radius_m
-    fits = _fits(depth, us, vs, zc, radius_m, focal_px, occ_tol, behind_tol, points_per_radius)
-    g = np.hypot(fits[:, 1], fits[:, 2])
-    ok = np.isfinite(g)
-    if ok.sum() < min_samples:
-        return np.zeros(0), np.zeros(0)
-    zs, g = zc[ok], g[ok]
-    nb = max(1, int(np.ceil(np.log(zs.max() / zs.min()) / np.log(BAND_RATIO))))
-    edges = zs.min() * BAND_RATIO ** np.arange(nb + 1)
-    edges[-1] = max(edges[-1], zs.max()) * (1 + 1e-9)
-    band = np.clip(np.searchsorted(edges, zs, side="right") - 1, 0, nb - 1)
-    scale = np.full(nb, np.nan)
-    for i in range(nb):
-        gi = g[band == i]
-        if gi.size >= min_samples:
-            scale[i] = float(np.quantile(gi, _Q)) / _RAYLEIGH_Q
-    have = np.flatnonzero(np.isfinite(scale))
+def immerkaer_gain(dilation: float, sigma_px: float) -> float:
+    """Variance of Immerkaer's operator (taps ``dilation`` px apart) on unit-variance noise correlated
+    as ``exp(-d^2 / (4 sigma^2))`` (white noise through a Gaussian of ``sigma`` px), over its value
+    on white noise (36): the operator is the product of two 1-D second differences, so its
+    variance is the square of ``sum_k c_k rho(dilation k)`` with ``c = (1, -4, 6, -4, 1)``."""
+    if sigma_px <= 0:
+        return 1.0
+    k = np.arange(-2, 3)
+    a = float(np.sum(np.array([1.0, -4.0, 6.0, -4.0, 1.0]) * np.exp(-(dilation * k) ** 2 / (4.0 * sigma_px ** 2))))
+    return a * a / 36.0
+
+
+_GAINS = np.array([[immerkaer_gain(s, g) for s in DILATIONS] for g in _SIGMAS])
+
+
+@dataclass
+class NoiseModel:
+    """The depth noise of one frame by depth band: a white part plus a part correlated over a
+    Gaussian, ``C(d) = white delta(d) + corr exp(-d^2 / (4 sigma^2))`` (m^2, d in px).
+
+    * ``edges`` (nb + 1,): band edges of the sphere-centre depth (m, increasing);
+    * ``white``, ``corr`` (nb,): the two variances (m^2); ``sigma_px`` (nb,): the correlation scale."""
+
+    edges: np.ndarray
+    white: np.ndarray
+    corr: np.ndarray
+    sigma_px: np.ndarray
+
+    def band(self, zc) -> np.ndarray:
+        """Band index of sphere-centre depths ``zc`` (m; the nearest band outside them)."""
+        return np.clip(np.searchsorted(self.edges, np.asarray(zc, np.float64), side="right") - 1, 0,
+                       self.white.size - 1)
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def immerkaer_at(d, y, x, s):
+    """|Immerkaer's operator| at one pixel, taps ``s`` px apart (inside the image), rows first in
+    float32; NaN where a tap is."""
+    t0 = d[y - s, x - s] - np.float32(2.0) * d[y - s, x] + d[y - s, x + s]
+    t1 = d[y, x - s] - np.float32(2.0) * d[y, x] + d[y, x + s]
+    t2 = d[y + s, x - s] - np.float32(2.0) * d[y + s, x] + d[y + s, x + s]
+    return abs(t0 - np.float32(2.0) * t1 + t2)
+
+
+@numba.njit(cache=True, nogil=True)
+def _immerkaer_samples(d, stride, dil):
+    """At every ``stride``-th pixel where the first dilation's taps are valid: |Immerkaer's operator|
+    at each of ``dil`` (m, len(dil); NaN where that dilation has an invalid tap or one outside the
+    image) and the pixel's depth (m,)."""
+    H, W = d.shape
+    o = dil[0]
+    n = len(range(o, H - o, stride)) * len(range(o, W - o, stride))
+    out = np.full((n, dil.size), np.nan, np.float32)
+    z = np.empty(n, np.float32)
+    m = 0
+    for y in range(o, H - o, stride):
+        for x in range(o, W - o, stride):
+            r = immerkaer_at(d, y, x, dil[0])
+            if not (r == r):
+                continue
+            out[m, 0] = r
+            for j in range(1, dil.size):
+                s = dil[j]
+                if y >= s and y < H - s and x >= s and x < W - s:
+                    out[m, j] = immerkaer_at(d, y, x, s)
+            z[m] = d[y, x]
+            m += 1
+    return out[:m], z[:m]
+
+
+def _fit_bands(v: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(white, corr, sigma) per row of ``v`` (nb, len(DILATIONS)): the operator's variance at each
+    dilation. For each trial sigma, the two variances by least squares in relative error
+    (non-negative: else the better of either part alone), then the sigma that fits best."""
+    a1 = np.broadcast_to((1.0 / v)[:, None, :], (v.shape[0],) + _GAINS.shape)   # model / v - 1: (white, corr)
+    a2 = _GAINS[None] / v[:, None, :]
+    m11, m12, m22 = (a1 * a1).sum(2), (a1 * a2).sum(2), (a2 * a2).sum(2)
+    r1, r2 = a1.sum(2), a2.sum(2)
+    det = m11 * m22 - m12 * m12
+    with np.errstate(invalid="ignore", divide="ignore"):
+        x1 = (m22 * r1 - m12 * r2) / det
+        x2 = (m11 * r2 - m12 * r1) / det
+    both = (det > 1e-9 * m11 * m22) & (x1 >= 0) & (x2 >= 0)
+    c1, c2 = np.maximum(r1 / m11, 0.0), np.maximum(r2 / m22, 0.0)
+    e1 = ((a1 * c1[..., None] - 1.0) ** 2).sum(2)
+    e2 = ((a2 * c2[..., None] - 1.0) ** 2).sum(2)
+    first = e1 <= e2
+    x1 = np.where(both, x1, np.where(first, c1, 0.0))
+    x2 = np.where(both, x2, np.where(first, 0.0, c2))
+    err = ((a1 * x1[..., None] + a2 * x2[..., None] - 1.0) ** 2).sum(2)
+    j = np.argmin(err, axis=1)
+    rows = np.arange(v.shape[0])
+    white, corr = x1[rows, j], x2[rows, j]
+    return white, corr, np.where(corr > 0, _SIGMAS[j], 0.0)
+
+
+@numba.njit(cache=True, nogil=True)
+def _band_variances(a, band, nb, min_samples, trim, trim_var):
+    """(nb, ndil) noise variance of the operator per band and spacing (NaN with fewer than
+    ``min_samples``): the mean square of the smaller ``trim`` of each band's samples ``a`` (m, ndil;
+    NaN invalid) over ``36 trim_var``. Where the band has ``min_samples`` samples valid at every
+    spacing only those, else each spacing's own valid ones."""
+    n, nd = a.shape
+    v = np.full((nb, nd), np.nan)
+    count = np.zeros(nb, np.int64)
+    for k in range(n):
+        count[band[k]] += 1
+    start = np.zeros(nb + 1, np.int64)
+    for b in range(nb):
+        start[b + 1] = start[b] + count[b]
+    idx = np.empty(n, np.int64)
+    fill = start[:-1].copy()
+    for k in range(n):
+        idx[fill[band[k]]] = k
+        fill[band[k]] += 1
+    for b in range(nb):
+        rows = idx[start[b]:start[b + 1]]
+        joint = 0
+        for k in rows:
+            ok = True
+            for j in range(nd):
+                if not (a[k, j] == a[k, j]):
+                    ok = False
+            if ok:
+                joint += 1
+        for j in range(nd):
+            vals = np.empty(rows.size, np.float64)
+            m = 0
+            for k in rows:
+                x = a[k, j]
+                if not (x == x):
+                    continue
+                if joint >= min_samples:
+                    ok = True
+                    for jj in range(nd):
+                        if not (a[k, jj] == a[k, jj]):
+                            ok = False
+                    if not ok:
+                        continue
+                vals[m] = x
+                m += 1
+            if m < min_samples:
+                continue
+            c = int(trim * m)
+            srt = np.partition(vals[:m], c) if c < m else vals[:m]
+            acc = 0.0
+            for q in range(c):
+                acc += srt[q] * srt[q]
+            v[b, j] = acc / max(c, 1) / (36.0 * trim_var)
+    return v
+
+
+def noise_model(depth: np.ndarray, radius_m: float, stride: int = 3, min_samples: int = 50) -> NoiseModel | None:
+    """The frame's :class:`NoiseModel`, from |Immerkaer's operator| with taps 1 to 4 px apart at
+    every ``stride``-th pixel (where the taps of every spacing are valid; in a band with too few
+    such pixels, each spacing where its own are), per band of sphere-centre depth (pixel depth + ``radius_m``). The
+    operator is zero on any quadric and its taps span at most 9 px, so a berry's or a leaf's shape
+    barely reaches it: it sees the noise, and how its variance changes with the taps' spacing
+    shows how the noise is correlated. Each band's trimmed mean square (``_TRIM``) gives the
+    operator's variance per spacing, fitted by
+    :func:`_fit_bands`. A band with fewer than ``min_samples`` samples of some spacing takes its
+    nearest neighbour's variances; None where no band has enough of every spacing."""
+    d = np.ascontiguousarray(depth, np.float32)
+    if d.ndim != 2 or min(d.shape) <= 2 * max(DILATIONS):
+        return None
+    a, z = _immerkaer_samples(d, int(stride), np.array(DILATIONS, np.int64))
+    if z.size < min_samples:
+        return None
+    zc = z.astype(np.float64) + radius_m
+    nb = max(1, int(np.ceil(np.log(zc.max() / zc.min()) / np.log(BAND_RATIO))))
+    edges = zc.min() * BAND_RATIO ** np.arange(nb + 1)
+    edges[-1] = max(edges[-1], zc.max()) * (1 + 1e-9)
+    band = np.clip(np.searchsorted(edges, zc, side="right") - 1, 0, nb - 1)
+    v = _band_variances(a, band, nb, int(min_samples), _TRIM, _TRIM_VAR)
+    have = np.flatnonzero(np.all(v > 0, axis=1))
     if have.size == 0:
-        scale[:] = float(np.quantile(g, _Q)) / _RAYLEIGH_Q
-    else:
-        for i in np.flatnonzero(~np.isfinite(scale)):
-            scale[i] = scale[have[np.argmin(np.abs(have - i))]]
-    return edges, scale
+        return None
+    for i in np.flatnonzero(~np.all(v > 0, axis=1)):
+        v[i] = v[have[np.argmin(np.abs(have - i))]]
+    white, corr, sig = _fit_bands(v)
+    return NoiseModel(edges, white, corr, sig)
 
 
-def sphere_evidence(depth: np.ndarray, us, vs, zc, radius_m: float, focal_px: float, edges: np.ndarray,
-                    scales: np.ndarray, occ_tol: float, behind_tol: float,
-                    points_per_radius: float = 6.0) -> np.ndarray:
+def sphere_evidence(depth: np.ndarray, us, vs, zc, radius_m: float, focal_px: float, model: NoiseModel,
+                    occ_tol: float, behind_tol: float, points_per_radius: float = 6.0) -> np.ndarray:
     """z-score (n,) of the sphere relief ``beta`` of candidates centred at pixels (us, vs) with
-    centre depth ``zc`` (m): ``beta`` over the noise scale of its depth band (:func:`noise_scales`;
-    nearest band outside them); NaN where no fit."""
+    centre depth ``zc`` (m): ``beta`` over its own standard deviation under the noise of the
+    candidate's depth band (:func:`noise_model`), computed for its own pixels; NaN where no fit."""
     us = np.asarray(us, np.float64)
-    if us.size == 0 or scales.size == 0:
+    if us.size == 0 or model is None:
         return np.full(us.size, np.nan)
     zc = np.asarray(zc, np.float64)
+    b = model.band(zc)
     fits = _fits(depth, us, np.asarray(vs, np.float64), zc, radius_m, focal_px, occ_tol, behind_tol,
-                 points_per_radius)
-    band = np.clip(np.searchsorted(edges, zc, side="right") - 1, 0, scales.size - 1)
+                 points_per_radius, model.sigma_px[b])
     with np.errstate(invalid="ignore", divide="ignore"):
-        return fits[:, 0] / scales[band]
+        return fits[:, 0] / np.sqrt(model.white[b] + model.corr[b] * fits[:, 4])
