@@ -99,6 +99,8 @@
     fusion:
       merge_radii: 0.6
       claim_radii: 1.0
+      ray_claim_radii: 0.5
+      ray_claim_front_radii: 3.0
       support_radii: 4.0
       patch_radii: 3.0
       patch_min_neighbours: 3

@@ -69,6 +69,27 @@ def test_merge_and_fuse():
     assert len(fuse(yolo, Berries(), R, FusionParams(knn_k=0, support_radii=0))) == 2
 
 
+def test_a_box_on_a_half_hidden_berry_claims_the_depth_berry_behind_it_on_its_line_of_sight():
+    """The box's snapped apex is the berry in front, so its centre lands 1-3 radii nearer than the
+    depth berry of the berry it shows: one berry, not two. A depth berry beside the ray, or one
+    further behind than ``ray_claim_front_radii``, is another berry."""
+    R = 0.007
+    hidden = np.array([0.010, 0.0, 0.30])
+    ray = hidden / np.linalg.norm(hidden)
+    front = hidden - 2.0 * R * ray + [0.0, 0.001, 0.0]             # the box's centre: on the occluder
+    depth = _b([hidden, [0.0, 0.02, 0.3], [0.02, 0.02, 0.3], [-0.01, 0.01, 0.3]], "peak")
+    out = fuse(_b([front], "yolo"), depth, R, FusionParams(knn_k=0))
+    assert sorted(out.source.tolist()) == ["fused", "peak", "peak", "peak"]
+    np.testing.assert_allclose(out.centres_m[out.source == "fused"][0], hidden)
+    # off: two berries for one
+    out = fuse(_b([front], "yolo"), depth, R, FusionParams(knn_k=0, ray_claim_radii=0.0))
+    assert sorted(out.source.tolist()) == ["peak", "peak", "peak", "peak", "yolo"]
+    # beside the ray (a neighbour), or too far behind: no claim
+    for other in (front + [0.6 * R, 0.0, 0.0], hidden - 3.5 * R * ray):
+        out = fuse(_b([other], "yolo"), depth, R, FusionParams(knn_k=0))
+        assert "fused" not in out.source.tolist()
+
+
 def test_boxes_in_a_row_along_a_cane_are_no_bunch():
     from grape_yield_ros.core.fusion import in_a_patch
 

@@ -18,7 +18,10 @@ has registered depth at less than ``snapping.min_depth_fill`` of its points
 1. snapped YOLO berries whose centres lie within ``fusion.merge_radii`` berry radii of one
    another converged on one berry: merged (the best score stays);
 2. each YOLO berry claims the nearest depth berry within ``fusion.claim_radii`` radii (3D):
-   such pairs are one berry, ``source`` ``fused``, at the depth stage's sphere centre;
+   such pairs are one berry, ``source`` ``fused``, at the depth stage's sphere centre; then an
+   unpaired YOLO berry claims an unclaimed depth berry behind it on its line of sight
+   (``fusion.ray_claim_radii``, ``fusion.ray_claim_front_radii``: a box on a half-hidden berry
+   snaps onto the berry in front of it);
 3. depth berries no YOLO berry claims are added (``source`` ``peak``); YOLO berries that claim
    none stay (``source`` ``yolo``) where a depth berry lies within ``fusion.support_radii``
    radii, or where other boxes around it spread over a surface (:func:`in_a_patch`): a berry
@@ -242,6 +245,8 @@ def fuse(yolo: Berries, depth: Berries, prior_radius_m: float, params: FusionPar
                 break
             if pair_of[i] < 0 and claimed_by[j] < 0:
                 pair_of[i], claimed_by[j] = j, i
+        if params.ray_claim_radii > 0 and np.any(pair_of < 0) and np.any(claimed_by < 0):
+            _claim_along_rays(yolo.centres_m, depth.centres_m, pair_of, claimed_by, R, params)
     both = pair_of >= 0
     parts = []
     if np.any(both):
@@ -269,6 +274,30 @@ def fuse(yolo: Berries, depth: Berries, prior_radius_m: float, params: FusionPar
     if len(out) and params.knn_k > 0:
         out = out.take(np.flatnonzero(~isolated(out.centres_m, params.knn_k, params.knn_max_radii * R)))
     return out
+
+
+def _claim_along_rays(yc: np.ndarray, dc: np.ndarray, pair_of: np.ndarray, claimed_by: np.ndarray, R: float,
+                      params: FusionParams) -> None:
+    """Step 2's second pass, in place: an unpaired YOLO berry claims the unclaimed depth berry on
+    its line of sight, nearest the ray first: within ``ray_claim_radii`` radii of the ray through
+    the depth berry's centre, and in front of that centre by at most ``ray_claim_front_radii``
+    radii (behind it by at most ``claim_radii``). A box that shows a half-hidden berry snaps onto
+    the berry in front (the apex it sees is the occluder's), so its centre lands nearer than the
+    berry's; the depth berry behind, on the same ray, is the one the box shows."""
+    yi = np.flatnonzero(pair_of < 0)
+    dj = np.flatnonzero(claimed_by < 0)
+    ray = dc[dj] / np.linalg.norm(dc[dj], axis=1, keepdims=True)
+    rel = dc[dj][None, :, :] - yc[yi][:, None, :]                  # from the YOLO centre to the depth centre
+    along = np.einsum("ijk,jk->ij", rel, ray)                       # > 0: the depth berry lies behind
+    lateral = np.linalg.norm(rel - along[..., None] * ray[None], axis=2)
+    ok = ((lateral <= params.ray_claim_radii * R) & (along <= params.ray_claim_front_radii * R)
+          & (along >= -params.claim_radii * R))
+    for flat in np.argsort(np.where(ok, lateral, np.inf), axis=None, kind="stable"):
+        a, b = divmod(int(flat), dj.size)
+        if not ok[a, b]:
+            break
+        if pair_of[yi[a]] < 0 and claimed_by[dj[b]] < 0:
+            pair_of[yi[a]], claimed_by[dj[b]] = dj[b], yi[a]
 
 
 def concat(parts: list[Berries]) -> Berries:

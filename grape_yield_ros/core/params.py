@@ -403,6 +403,12 @@ class FusionParams(StageParams):
                                     "radii (3D) converged on one berry and are merged", lo=0.0, hi=10.0)
     claim_radii: float = param(1.0, "--detector fused: a YOLO berry and a depth berry within this many radii "
                                     "(3D) are one berry (source fused)", lo=0.0, hi=10.0)
+    ray_claim_radii: float = param(0.5, "--detector fused: then an unpaired YOLO berry claims an unclaimed depth "
+                                        "berry whose centre lies within this many radii of its line of sight (a box "
+                                        "on a half-hidden berry snaps onto the berry in front); 0 = off", lo=0.0,
+                                   hi=10.0)
+    ray_claim_front_radii: float = param(3.0, "--detector fused: ... with the YOLO berry's centre in front of the "
+                                              "depth berry's by at most this many radii", lo=0.0, hi=100.0)
     support_radii: float = param(4.0, "--detector fused: a YOLO berry that no depth berry confirms is kept only "
                                       "where a depth berry lies within this many radii (it is in a bunch); 0 = "
                                       "keep them all", lo=0.0, hi=1000.0)
