@@ -143,6 +143,24 @@ def test_the_fits_variance_under_correlated_noise_matches_monte_carlo():
                        np.array([st]))[0, 4] == 1.0
 
 
+def test_the_fit_leaves_out_an_occluder_in_front_of_the_berry_but_not_the_noise():
+    """A stalk across the berry, nearer than its rim but not than its apex (the apex test keeps
+    it): the fit with the noise std drops those pixels and reads the clean sphere's relief; on the
+    sphere alone it drops almost nothing."""
+    r = R * F / 0.3
+    clean = spheres(plane(0.33), [(0.0, 0.0, 0.3)], [R]).astype(np.float32)
+    yy = np.broadcast_to((np.arange(H)[:, None] - CY) / r, clean.shape)
+    stalk = np.where((yy > 0.55) & (yy < 0.75), np.float32(0.3 - R + 0.001), clean).astype(np.float32)
+    noise = np.random.default_rng(0).normal(0, 2e-4, clean.shape)
+    one = lambda d, std: sphere_fits((d + noise).astype(np.float32), np.array([CX]), np.array([CY]),  # noqa
+                                     np.array([0.3]), np.array([r]), R, 0.5 * R, R, np.array([1]), None,
+                                     None if std is None else np.array([std]))[0]
+    ref, kept, plain = one(clean, 2e-4), one(stalk, 2e-4), one(stalk, None)
+    assert ref[3] > 0.995                                      # noise alone: (almost) nothing dropped
+    assert 0.85 < kept[3] < 0.97 and plain[3] == 1.0           # the stalk's pixels dropped
+    assert abs(kept[0] / ref[0] - 1) < 0.5 * abs(plain[0] / ref[0] - 1)
+
+
 @pytest.mark.parametrize("z0, sigma_mm", [(0.55, 1.0), (0.55, 2.0), (0.3, 1.0), (0.3, 2.0)])
 def test_correlated_noise_on_a_flat_leaf_gives_no_berries(z0, sigma_mm):
     d = _noisy(plane(z0, 0.2, -0.1), sigma_mm, 1.0, seed=5)

@@ -36,14 +36,19 @@ import numpy as np
 
 
 @numba.njit(cache=True, nogil=True)
-def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps, corr_px=None):
+def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps, corr_px=None, noise_std=None,
+                trim_sigmas=3.0, passes=3):
     """Least-squares fit of ``depth ~ c + p x + q y + beta h + g1 h cos 2t + g2 h sin 2t`` over each
     candidate's own pixels: ``h = R (1 - sqrt(1 - rho^2))`` the relief of a sphere of radius R
     (``beta = 1``; 0 on any plane), ``t`` the polar angle, so that ``g1, g2`` are the relief's
     deviatoric (quadrupolar) part, 0 on a sphere, which noise alone gives. The disk of ``r_px[i]`` px
     around (us[i], vs[i]) (the projected centre); pixels nearer than the sphere's apex depth
     ``zc[i] - R`` by more than ``occ_tol`` (an occluder) or farther than its centre by more than
-    ``behind_tol`` (background) left out; a lattice of ``steps[i]`` px.
+    ``behind_tol`` (background) left out; a lattice of ``steps[i]`` px. With ``noise_std`` (n,) (m,
+    the per-pixel depth noise), the fit is repeated up to ``passes`` times without the pixels that
+    lie nearer than it by more than ``trim_sigmas`` of that: the part of an occluder in front that
+    the apex test keeps (a neighbour overlapping the berry's rim is nearer than the rim, not than
+    the apex); noise alone puts a pixel there about once in a thousand.
 
     Returns (n, 5): beta, g1, g2 in units of their own white-noise std (so that with white noise
     of std s each is N(0, s^2) apart from the signal: metres), the own share of the disk, and the
@@ -57,7 +62,6 @@ def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps, c
     M = np.zeros((6, 6))
     L = np.zeros((6, 6))
     b = np.zeros(6)
-    v = np.zeros(6)
     coef = np.zeros(6)
     e = np.zeros(6)
     col = np.zeros(6)
@@ -73,10 +77,10 @@ def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps, c
         iu = int(np.floor(u0 + 0.5))
         iv = int(np.floor(v0 + 0.5))
         apex = zc[i] - radius_m
-        M[:, :] = 0.0
-        b[:] = 0.0
         G = 2 * kr + 1
-        basis = np.zeros((G, G, 6))         # each own point's v (zero elsewhere), for the correlated variance
+        basis = np.zeros((G * G, 6))          # each own point's v, its depth - zc and grid cell
+        dz = np.zeros(G * G)
+        cell = np.zeros(G * G, np.int64)
         n_own = 0
         n_disk = 0
         for jy in range(-kr, kr + 1):
@@ -96,24 +100,65 @@ def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps, c
                     continue
                 h = radius_m * (1.0 - np.sqrt(1.0 - rho2))
                 hr = h / rho2 if rho2 > 0 else 0.5 * radius_m
-                v[0] = 1.0
-                v[1] = dx
-                v[2] = dy
-                v[3] = h
-                v[4] = hr * (dx * dx - dy * dy)
-                v[5] = hr * 2.0 * dx * dy
-                for a in range(6):
-                    b[a] += v[a] * (z - zc[i])
-                    basis[jy + kr, jx + kr, a] = v[a]
-                    for c in range(a, 6):
-                        M[a, c] += v[a] * v[c]
+                basis[n_own, 0] = 1.0
+                basis[n_own, 1] = dx
+                basis[n_own, 2] = dy
+                basis[n_own, 3] = h
+                basis[n_own, 4] = hr * (dx * dx - dy * dy)
+                basis[n_own, 5] = hr * 2.0 * dx * dy
+                dz[n_own] = z - zc[i]
+                cell[n_own] = (jy + kr) * G + jx + kr
                 n_own += 1
-        if n_own < 12:
+        use = np.ones(n_own, np.bool_)
+        ok = False
+        trim = noise_std is not None and noise_std[i] > 0
+        for it in range(passes if trim else 1):
+            M[:, :] = 0.0
+            b[:] = 0.0
+            m = 0
+            for k in range(n_own):
+                if not use[k]:
+                    continue
+                m += 1
+                for a in range(6):
+                    b[a] += basis[k, a] * dz[k]
+                    for c in range(a, 6):
+                        M[a, c] += basis[k, a] * basis[k, c]
+            # M = L L^T (Cholesky); a pivot that is not positive: a singular fit
+            ok = m >= 12 and _cholesky6(M, L)
+            if not ok:
+                break
+            _chol_solve6(L, b, coef)
+            if not trim:
+                break
+            lim = -trim_sigmas * noise_std[i]
+            changed = False
+            for k in range(n_own):
+                fit = 0.0
+                for a in range(6):
+                    fit += basis[k, a] * coef[a]
+                out_k = dz[k] - fit < lim
+                if out_k == use[k]:
+                    use[k] = not out_k
+                    changed = True
+            if not changed:
+                break
+        if not ok:
             continue
-        # M = L L^T (Cholesky); a pivot that is not positive: a singular fit
-        if not _cholesky6(M, L):
-            continue
-        _chol_solve6(L, b, coef)
+        if trim:                                  # the fit over the points kept last
+            M[:, :] = 0.0
+            b[:] = 0.0
+            m = 0
+            for k in range(n_own):
+                if use[k]:
+                    m += 1
+                    for a in range(6):
+                        b[a] += basis[k, a] * dz[k]
+                        for c in range(a, 6):
+                            M[a, c] += basis[k, a] * basis[k, c]
+            if m < 12 or not _cholesky6(M, L):
+                continue
+            _chol_solve6(L, b, coef)
         for a in (3, 4, 5):
             e[:] = 0.0
             e[a] = 1.0
@@ -123,31 +168,34 @@ def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps, c
                 w3[:] = col                  # beta's row of M^-1
         if not (minv[3] > 0 and minv[4] > 0 and minv[5] > 0):
             continue
+        n_use = 0
+        for k in range(n_own):
+            if use[k]:
+                n_use += 1
         out[i, 0] = coef[3] / np.sqrt(minv[3])
         out[i, 1] = coef[4] / np.sqrt(minv[4])
         out[i, 2] = coef[5] / np.sqrt(minv[5])
-        out[i, 3] = n_own / max(n_disk, 1)
+        out[i, 3] = n_use / max(n_disk, 1)
         sc = 0.0 if corr_px is None else corr_px[i]
         out[i, 4] = 1.0
         if sc > 0:
-            out[i, 4] = _correlated_variance(basis, w3, st, sc) / minv[3]
+            wg = np.zeros((G, G))
+            for k in range(n_own):
+                if use[k]:
+                    s = 0.0
+                    for a in range(6):
+                        s += basis[k, a] * w3[a]
+                    wg[cell[k] // G, cell[k] % G] = s
+            out[i, 4] = _correlated_variance(wg, st, sc) / minv[3]
     return out
 
 
 @numba.njit(cache=True, nogil=True)
-def _correlated_variance(basis, w3, st, sc):
-    """``w^T P w`` for :func:`sphere_fits`' beta weights ``w_k = v_k . w3`` over one candidate's own
-    lattice points (``basis`` (G, G, 6): each point's v on the lattice grid, 0 where not its own)
-    and ``P`` the correlation ``exp(-d^2 / (4 sc^2))`` between points ``st`` px apart per grid
-    step: a separable Gaussian, so two 1-D passes over the grid."""
-    G = basis.shape[0]
-    wg = np.zeros((G, G))
-    for y in range(G):
-        for x in range(G):
-            s = 0.0
-            for a in range(6):
-                s += basis[y, x, a] * w3[a]
-            wg[y, x] = s
+def _correlated_variance(wg, st, sc):
+    """``w^T P w`` for :func:`sphere_fits`' beta weights ``wg`` (G, G) on one candidate's lattice grid
+    (0 where not its own point) and ``P`` the correlation ``exp(-d^2 / (4 sc^2))`` between points
+    ``st`` px apart per grid step: a separable Gaussian, so two 1-D passes over the grid."""
+    G = wg.shape[0]
     m = min(G - 1, int(6.0 * sc / st) + 1)
     g = np.empty(2 * m + 1)
     for k in range(-m, m + 1):
@@ -208,13 +256,14 @@ def _chol_solve6(L, b, x):
         x[i] = s / L[i, i]
 
 
-def _fits(depth, us, vs, zc, radius_m, focal_px, occ_tol, behind_tol, points_per_radius, corr_px=None):
+def _fits(depth, us, vs, zc, radius_m, focal_px, occ_tol, behind_tol, points_per_radius, corr_px=None,
+          noise_std=None):
     """:func:`sphere_fits` at the prior radius's projection, about ``points_per_radius`` lattice
     points across each radius."""
     r = radius_m * focal_px / zc
+    f64 = lambda a: None if a is None else np.ascontiguousarray(a, np.float64)  # noqa: E731
     return sphere_fits(depth, us, vs, zc, r, float(radius_m), float(occ_tol), float(behind_tol),
-                       np.maximum(1, np.floor(r / points_per_radius)).astype(np.int64),
-                       None if corr_px is None else np.ascontiguousarray(corr_px, np.float64))
+                       np.maximum(1, np.floor(r / points_per_radius)).astype(np.int64), f64(corr_px), f64(noise_std))
 
 
 #: depth bands of the noise model: ratio between band edges
@@ -418,13 +467,15 @@ def sphere_evidence(depth: np.ndarray, us, vs, zc, radius_m: float, focal_px: fl
                     occ_tol: float, behind_tol: float, points_per_radius: float = 6.0) -> np.ndarray:
     """z-score (n,) of the sphere relief ``beta`` of candidates centred at pixels (us, vs) with
     centre depth ``zc`` (m): ``beta`` over its own standard deviation under the noise of the
-    candidate's depth band (:func:`noise_model`), computed for its own pixels; NaN where no fit."""
+    candidate's depth band (:func:`noise_model`), computed for its own pixels (an occluder's
+    pixels that the fit finds in front of it by more than 3 noise stds are not its own); NaN
+    where no fit."""
     us = np.asarray(us, np.float64)
     if us.size == 0 or model is None:
         return np.full(us.size, np.nan)
     zc = np.asarray(zc, np.float64)
     b = model.band(zc)
     fits = _fits(depth, us, np.asarray(vs, np.float64), zc, radius_m, focal_px, occ_tol, behind_tol,
-                 points_per_radius, model.sigma_px[b])
+                 points_per_radius, model.sigma_px[b], np.sqrt(model.white[b] + model.corr[b]))
     with np.errstate(invalid="ignore", divide="ignore"):
         return fits[:, 0] / np.sqrt(model.white[b] + model.corr[b] * fits[:, 4])
