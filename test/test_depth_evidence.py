@@ -170,6 +170,21 @@ def test_correlated_noise_on_a_flat_leaf_gives_no_berries(z0, sigma_mm):
         assert len(_kept(_detector(convex_min_evidence=0.0), d)) > 50
 
 
+def test_a_leaf_too_small_to_tell_the_noise_apart_still_needs_the_evidence():
+    """A 45 px patch of leaf with correlated noise (the rest of the frame without depth): too few
+    pixels for the correlation ratio (NaN), so nothing says the noise is white; the evidence is
+    asked for, and the noise blobs the fine-scale tests see are no berries."""
+    kept = seen = 0
+    for seed in range(4):
+        d = _noisy(plane(0.55, 0.2, -0.1), 2.0, 1.0, seed=seed)
+        patch = np.full(d.shape, np.nan, np.float32)
+        patch[100:145, 100:145] = d[100:145, 100:145]
+        assert np.isnan(correlation_ratio(patch))
+        kept += len(_kept(_detector(), patch))
+        seen += len(_kept(_detector(convex_min_evidence=0.0), patch))
+    assert kept <= 1 and seen >= 10, (kept, seen)
+
+
 @pytest.mark.parametrize("z0, corr_px", [(0.3, 1.0), (0.3, 2.0), (0.2, 1.0)])
 def test_berries_in_correlated_noise_are_found_and_nothing_else(z0, corr_px):
     """A bunch that fills its depth band: the noise must be read from the noise, not from the

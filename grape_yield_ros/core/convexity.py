@@ -871,10 +871,11 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
                                                     jump_radii=jump_radii, jump_slope=jump_slope,
                                                     min_sigma_px=min_sigma_px, step_sigmas=step_sigmas,
                                                     jump_sigmas=jump_sigmas, min_radius_px=min_radius_px)
-    bands = None
-    if min_evidence > 0 and correlation_ratio(cut) >= evidence_min_ratio:
-        # the noise is spatially correlated: the noise of a berry-sized fit, measured (depth_evidence)
-        bands = noise_model(cut, radius_m)
+    noise = None
+    if min_evidence > 0 and not correlation_ratio(cut) < evidence_min_ratio:
+        # the noise is spatially correlated, or too few pixels tell (NaN: a sparse map, as after a
+        # phone's flying-pixel removal): the noise of a berry-sized fit, measured (depth_evidence)
+        noise = noise_model(cut, radius_m)
     kmin_sig, base = _significant(kmin, kmean, knoise, np.float32(noise_sigmas),
                                   np.float32(min_curvature_ratio / radius_m), np.float32(max_curvature_ratio / radius_m))
     use_rays = rays is not None
@@ -907,7 +908,7 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
             occ = _occluded_fraction(d, c[small], float(radius_m), float(fx), float(fy), float(cx), float(cy),
                                      float(occluder_radii * radius_m), rays_a, use_rays)
             ok[small[occ >= occluded_fraction]] = True
-        if bands is not None and ok.any():
+        if noise is not None and ok.any():
             # the whole berry's depth must show a sphere's relief, significant for the noise the frame
             # shows at that scale (depth_evidence); one partly hidden behind something nearer, less so
             cand = np.flatnonzero(ok)
@@ -915,7 +916,7 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
             with np.errstate(invalid="ignore", divide="ignore"):
                 uu = fx * cc[:, 0] / cc[:, 2] + cx
                 vv = fy * cc[:, 1] / cc[:, 2] + cy
-            ev = sphere_evidence(cut, uu, vv, cc[:, 2], radius_m, f, bands, occluder_radii * radius_m,
+            ev = sphere_evidence(cut, uu, vv, cc[:, 2], radius_m, f, noise, occluder_radii * radius_m,
                                  evidence_behind_radii * radius_m)
             need = np.full(cand.size, float(min_evidence))
             # only where the evidence lies between the two bars does the occlusion decide

@@ -253,7 +253,8 @@ class PeakParams(StageParams):
                                                   "depth noise is spatially correlated, which the fine-scale tests "
                                                   "(independent pixels) understate: Immerkaer's operator dilated to 3 px "
                                                   "reads at least this x the undilated one (1 on white noise, 1.9 for "
-                                                  "a correlation of 0.5 px; convexity.correlation_ratio); 0: always",
+                                                  "a correlation of 0.5 px; convexity.correlation_ratio), or where too few "
+                                                  "pixels tell; 0: always",
                                              lo=0.0, hi=100.0)
     convex_evidence_behind_radii: float = param(1.0, "convexity: in that fit, disk pixels farther than the sphere's "
                                                      "centre by this many prior radii are background, not the berry",
