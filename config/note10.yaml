@@ -43,6 +43,8 @@
       convex_min_evidence: 5.0
       convex_min_evidence_occluded: 2.5
       convex_evidence_min_ratio: 1.4
+      convex_fragment_area: 0.04
+      convex_fragment_neighbour_radii: 2.5
       convex_evidence_behind_radii: 1.0
       convex_max_area: 2.0
       convex_jump_radii: 0.5

@@ -197,6 +197,27 @@ def test_berries_in_correlated_noise_are_found_and_nothing_else(z0, corr_px):
     assert np.count_nonzero(dist >= R) <= 2
 
 
+def _found(det, d, cs):
+    k = _kept(det, d)
+    centres = k.points_d + R * k.points_d / np.linalg.norm(k.points_d, axis=1, keepdims=True)
+    dist = np.linalg.norm(centres[:, None, :] - cs[None], axis=2).min(axis=1)
+    return int(np.count_nonzero(dist < R)), int(np.count_nonzero(dist >= R))
+
+
+def test_fragments_of_berries_broken_up_by_correlated_noise_are_kept_beside_whole_ones():
+    """Correlated noise breaks some berries' convex regions into pieces below the area bar; where
+    the evidence is asked for, such a fragment is kept when the evidence confirms it and a berry
+    found whole lies beside it. Without a whole neighbour (radius 0) none is kept, and the whole
+    ones stay exactly as without fragments (a fragment never wins a merge over a whole region)."""
+    d, cs = _bunch(0.2)
+    dn = _noisy(d, 1.0, 1.0, seed=2)
+    with_f, off, alone = (_found(_detector(**kw), dn, cs) for kw in (
+        {}, {"convex_fragment_area": 0.0}, {"convex_fragment_neighbour_radii": 0.0}))
+    assert with_f[0] >= off[0] + 5, (with_f, off)
+    assert with_f[1] <= 1
+    assert alone == off
+
+
 def test_white_noise_frames_are_left_as_the_fine_scale_tests_find_them():
     d, _ = _bunch(0.3)
     dn = _noisy(d, 1.0, 0.0, seed=4)

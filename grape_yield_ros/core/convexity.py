@@ -53,7 +53,10 @@ Algorithm (all sizes follow the expected berry radius in pixels at each pixel's 
    at least ``evidence_min_ratio``), which the per-pixel noise estimate (independent pixels)
    understates, a region must also show a sphere's relief over its whole berry by
    ``min_evidence`` noise stds measured at that scale (``min_evidence_occluded`` where its
-   sphere is hidden as above): :mod:`.depth_evidence`.
+   sphere is hidden as above): :mod:`.depth_evidence`. There a region down to ``fragment_area``
+   (a berry's region that the correlated noise broke up) is a candidate too, kept only with
+   that evidence and within ``fragment_neighbour_radii`` radii of a berry found whole (the
+   neighbour that hides the rest of it).
 6. Centre of each region: every pixel's surface point pushed one radius along the
    inward surface normal (the centre of the sphere that the pixel's surface patch lies
    on), averaged over the region (weights: the smaller curvature). Regions are taken at
@@ -851,7 +854,8 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
                    min_isotropy: float = 0.3, step_sigmas: float = 0.5, jump_sigmas: float = 4.0,
                    min_area_occluded: float = 0.02, occluded_fraction: float = 0.35, occluder_radii: float = 0.5,
                    min_radius_px: float = 0.0, min_evidence: float = 0.0, min_evidence_occluded: float = 0.0,
-                   evidence_behind_radii: float = 1.0, evidence_min_ratio: float = 0.0, rays: np.ndarray | None = None,
+                   evidence_behind_radii: float = 1.0, evidence_min_ratio: float = 0.0, fragment_area: float = 0.0,
+                   fragment_neighbour_radii: float = 2.5, rays: np.ndarray | None = None,
                    want_mask: bool = True) -> ConvexBerries:
     """Berry candidates of one depth map from its berry-convex regions (module docstring).
 
@@ -882,7 +886,7 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
     rays_a = np.ascontiguousarray(rays, np.float32) if use_rays else np.zeros((2, 1, 1), np.float32)
     # candidate regions at thresholds min_curvature_ratio * 2^k, k < levels: touching berries whose
     # regions join at the lowest threshold come apart at a higher one (their shared rim is less curved)
-    cand_c, cand_area, cand_cap, cand_k, cand_lab, cand_sig = [], [], [], [], [], []
+    cand_c, cand_area, cand_cap, cand_k, cand_lab, cand_sig, cand_weak = [], [], [], [], [], [], []
     labels_out = np.zeros((H, W), np.int32)
     berry_mask = np.zeros((H, W), bool)
     for k in range(max(1, int(threshold_levels))):
@@ -908,6 +912,12 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
             occ = _occluded_fraction(d, c[small], float(radius_m), float(fx), float(fy), float(cx), float(cy),
                                      float(occluder_radii * radius_m), rays_a, use_rays)
             ok[small[occ >= occluded_fraction]] = True
+        # where the evidence is asked for, a smaller region may be a fragment of a berry that correlated
+        # noise broke up: the evidence must confirm it, and a berry beside it (below) must be found
+        weak = np.zeros(n, bool)
+        if noise is not None and fragment_area > 0:
+            weak = fit & ~ok & (a >= fragment_area)
+            ok |= weak
         if noise is not None and ok.any():
             # the whole berry's depth must show a sphere's relief, significant for the noise the frame
             # shows at that scale (depth_evidence); one partly hidden behind something nearer, less so
@@ -929,6 +939,7 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
         cand_c.append(c[ok]); cand_area.append(a[ok]); cand_cap.append(cap[ok]); cand_k.append(kk[ok])
         cand_sig.append(sg[ok])
         cand_lab.append(np.full(int(ok.sum()), k))
+        cand_weak.append(weak[ok])
         if want_mask:
             berry_mask |= ok[labels]
         if k == 0:
@@ -944,8 +955,10 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
     kk = np.concatenate(cand_k)
     sig_all = np.concatenate(cand_sig)
     level = np.concatenate(cand_lab)
-    # merge centres closer than merge_radii * R: the lowest threshold's region wins, then the larger
-    idx = np.lexsort((-area_ratio, level))
+    weak_all = np.concatenate(cand_weak)
+    # merge centres closer than merge_radii * R: a whole region before a fragment, then the lowest
+    # threshold's region, then the larger
+    idx = np.lexsort((-area_ratio, level, weak_all))
     keep: list[int] = []
     if idx.size:
         C = cen[idx]
@@ -957,6 +970,18 @@ def convex_berries(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: flo
             keep.append(i)
             taken |= dd[i] < merge_radii * radius_m
     sel = idx[keep] if keep else np.zeros(0, np.int64)
+    weak = weak_all[sel]
+    if weak.any():
+        # a fragment is a half-hidden berry's visible sliver: what hides it is a berry beside it (a
+        # sliver alone on a leaf is not one); kept only within fragment_neighbour_radii of a whole one
+        whole = cen[sel[~weak]]
+        near = np.zeros(int(weak.sum()), bool)
+        if len(whole):
+            near = np.linalg.norm(cen[sel[weak]][:, None, :] - whole[None], axis=2).min(axis=1) \
+                <= fragment_neighbour_radii * radius_m
+        good = ~weak
+        good[np.flatnonzero(weak)[near]] = True
+        sel = sel[good]
     C = cen[sel]
     with np.errstate(invalid="ignore", divide="ignore"):
         u = fx * C[:, 0] / C[:, 2] + cx

@@ -273,7 +273,9 @@ class DepthBerryDetector:
                                 min_radius_px=pp.convex_min_radius_px, min_evidence=pp.convex_min_evidence,
                                 min_evidence_occluded=pp.convex_min_evidence_occluded,
                                 evidence_behind_radii=pp.convex_evidence_behind_radii,
-                                evidence_min_ratio=pp.convex_evidence_min_ratio, want_mask=n > 0,
+                                evidence_min_ratio=pp.convex_evidence_min_ratio,
+                                fragment_area=pp.convex_fragment_area,
+                                fragment_neighbour_radii=pp.convex_fragment_neighbour_radii, want_mask=n > 0,
                                 rays=self._rays(cam))
             m = len(cb)
             ccen = cb.centres_m

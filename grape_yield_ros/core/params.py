@@ -256,6 +256,13 @@ class PeakParams(StageParams):
                                                   "a correlation of 0.5 px; convexity.correlation_ratio), or where too few "
                                                   "pixels tell; 0: always",
                                              lo=0.0, hi=100.0)
+    convex_fragment_area: float = param(0.04, "convexity: where the berry-scale evidence is asked for, a convex "
+                                              "region down to this fraction of pi r_px^2 (below convex_min_area) is a "
+                                              "candidate too: a berry's region that correlated noise broke up; it "
+                                              "needs the evidence and a berry found whole beside it; 0 = off",
+                                        lo=0.0, hi=10.0)
+    convex_fragment_neighbour_radii: float = param(2.5, "convexity: ... within this many prior radii (3D centres; "
+                                                        "touching berries: 2)", lo=0.0, hi=100.0)
     convex_evidence_behind_radii: float = param(1.0, "convexity: in that fit, disk pixels farther than the sphere's "
                                                      "centre by this many prior radii are background, not the berry",
                                                 lo=0.1, hi=10.0)
