@@ -50,6 +50,13 @@ def _kept(det, depth):
     return p.take(p.kept)
 
 
+def _found(det, d, cs):
+    k = _kept(det, d)
+    centres = k.points_d + R * k.points_d / np.linalg.norm(k.points_d, axis=1, keepdims=True)
+    dist = np.linalg.norm(centres[:, None, :] - cs[None], axis=2).min(axis=1)
+    return int(np.count_nonzero(dist < R)), int(np.count_nonzero(dist >= R))
+
+
 def test_a_sphere_reads_relief_and_no_quadrupole_a_plane_neither():
     z = spheres(np.full((H, W), np.inf), [(0.0, 0.0, 0.3)], [R])
     d = np.where(np.isfinite(z), z, plane(0.33)).astype(np.float32)
@@ -190,18 +197,9 @@ def test_berries_in_correlated_noise_are_found_and_nothing_else(z0, corr_px):
     """A bunch that fills its depth band: the noise must be read from the noise, not from the
     creases between its berries (which once made most of them fail the evidence)."""
     d, cs = _bunch(z0)
-    k = _kept(_detector(), _noisy(d, 1.0, corr_px, seed=2))
-    centres = k.points_d + R * k.points_d / np.linalg.norm(k.points_d, axis=1, keepdims=True)
-    dist = np.linalg.norm(centres[:, None, :] - cs[None], axis=2).min(axis=1)
-    assert np.count_nonzero(dist < R) >= (0.8 if (z0, corr_px) == (0.3, 1.0) else 0.7) * len(cs)
-    assert np.count_nonzero(dist >= R) <= 2
-
-
-def _found(det, d, cs):
-    k = _kept(det, d)
-    centres = k.points_d + R * k.points_d / np.linalg.norm(k.points_d, axis=1, keepdims=True)
-    dist = np.linalg.norm(centres[:, None, :] - cs[None], axis=2).min(axis=1)
-    return int(np.count_nonzero(dist < R)), int(np.count_nonzero(dist >= R))
+    found, false = _found(_detector(), _noisy(d, 1.0, corr_px, seed=2), cs)
+    assert found >= (0.8 if (z0, corr_px) == (0.3, 1.0) else 0.7) * len(cs)
+    assert false <= 2
 
 
 def test_fragments_of_berries_broken_up_by_correlated_noise_are_kept_beside_whole_ones():

@@ -22,9 +22,9 @@ and how its variance grows with the taps' spacing says how the noise is correlat
 band (the noise grows with range) those variances fit a white part (quantisation, shot noise)
 plus a part correlated over a Gaussian. ``beta``'s variance under that noise is then computed for
 each candidate's own pixels (``w^T C w`` with ``w`` the fit's weights), so the evidence is a
-z-score whether the noise is white or correlated. (An earlier version took the scale from the
-fit's quadrupolar part at a lattice of points over the frame; where a band was all bunch, the
-creases between berries inflated it several-fold and most berries failed the test.)
+z-score whether the noise is white or correlated. The fit leaves out what it finds well in front
+of it (an occluder over the berry's rim). Berry shapes never enter the noise estimate, so a
+band that is all bunch reads its noise as a band of leaf does.
 """
 
 from __future__ import annotations
@@ -110,55 +110,17 @@ def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps, c
                 cell[n_own] = (jy + kr) * G + jx + kr
                 n_own += 1
         use = np.ones(n_own, np.bool_)
-        ok = False
-        trim = noise_std is not None and noise_std[i] > 0
-        for it in range(passes if trim else 1):
-            M[:, :] = 0.0
-            b[:] = 0.0
-            m = 0
-            for k in range(n_own):
-                if not use[k]:
-                    continue
-                m += 1
-                for a in range(6):
-                    b[a] += basis[k, a] * dz[k]
-                    for c in range(a, 6):
-                        M[a, c] += basis[k, a] * basis[k, c]
-            # M = L L^T (Cholesky); a pivot that is not positive: a singular fit
-            ok = m >= 12 and _cholesky6(M, L)
-            if not ok:
+        lim = 0.0                                 # < 0: trim the points that far in front of the fit
+        if noise_std is not None:
+            if noise_std[i] > 0:
+                lim = -trim_sigmas * noise_std[i]
+        ok = _fit_kept(basis, dz, use, n_own, M, L, b, coef)
+        for _ in range(passes if lim < 0 else 0):
+            if not ok or not _drop_in_front(basis, dz, use, n_own, coef, lim):
                 break
-            _chol_solve6(L, b, coef)
-            if not trim:
-                break
-            lim = -trim_sigmas * noise_std[i]
-            changed = False
-            for k in range(n_own):
-                fit = 0.0
-                for a in range(6):
-                    fit += basis[k, a] * coef[a]
-                out_k = dz[k] - fit < lim
-                if out_k == use[k]:
-                    use[k] = not out_k
-                    changed = True
-            if not changed:
-                break
+            ok = _fit_kept(basis, dz, use, n_own, M, L, b, coef)
         if not ok:
             continue
-        if trim:                                  # the fit over the points kept last
-            M[:, :] = 0.0
-            b[:] = 0.0
-            m = 0
-            for k in range(n_own):
-                if use[k]:
-                    m += 1
-                    for a in range(6):
-                        b[a] += basis[k, a] * dz[k]
-                        for c in range(a, 6):
-                            M[a, c] += basis[k, a] * basis[k, c]
-            if m < 12 or not _cholesky6(M, L):
-                continue
-            _chol_solve6(L, b, coef)
         for a in (3, 4, 5):
             e[:] = 0.0
             e[a] = 1.0
@@ -188,6 +150,44 @@ def sphere_fits(depth, us, vs, zc, r_px, radius_m, occ_tol, behind_tol, steps, c
                     wg[cell[k] // G, cell[k] % G] = s
             out[i, 4] = _correlated_variance(wg, st, sc) / minv[3]
     return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _fit_kept(basis, dz, use, n, M, L, b, coef):
+    """Least squares of ``dz`` on ``basis`` (rows k < n where ``use``) into ``coef``, with ``M`` its
+    normal matrix and ``L`` the Cholesky factor; False with fewer than 12 points or a pivot that is
+    not positive (a singular fit)."""
+    M[:, :] = 0.0
+    b[:] = 0.0
+    m = 0
+    for k in range(n):
+        if not use[k]:
+            continue
+        m += 1
+        for a in range(6):
+            b[a] += basis[k, a] * dz[k]
+            for c in range(a, 6):
+                M[a, c] += basis[k, a] * basis[k, c]
+    if m < 12 or not _cholesky6(M, L):
+        return False
+    _chol_solve6(L, b, coef)
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def _drop_in_front(basis, dz, use, n, coef, lim):
+    """``use[k]``: whether point k's residual from the fit ``coef`` is not below ``lim`` (< 0: that
+    far in front of it); True where any point changed."""
+    changed = False
+    for k in range(n):
+        fit = 0.0
+        for a in range(6):
+            fit += basis[k, a] * coef[a]
+        keep = dz[k] - fit >= lim
+        if keep != use[k]:
+            use[k] = keep
+            changed = True
+    return changed
 
 
 @numba.njit(cache=True, nogil=True)
@@ -384,43 +384,34 @@ def _band_variances(a, band, nb, min_samples, trim, trim_var):
     spacing only those, else each spacing's own valid ones."""
     n, nd = a.shape
     v = np.full((nb, nd), np.nan)
-    count = np.zeros(nb, np.int64)
+    whole = np.ones(n, np.bool_)               # valid at every spacing
+    joint = np.zeros(nb, np.int64)
     for k in range(n):
-        count[band[k]] += 1
-    start = np.zeros(nb + 1, np.int64)
+        for j in range(nd):
+            if not (a[k, j] == a[k, j]):
+                whole[k] = False
+        if whole[k]:
+            joint[band[k]] += 1
+    start = np.zeros(nb + 1, np.int64)          # each band's samples together, in their order
+    for k in range(n):
+        start[band[k] + 1] += 1
     for b in range(nb):
-        start[b + 1] = start[b] + count[b]
-    idx = np.empty(n, np.int64)
+        start[b + 1] += start[b]
+    order = np.empty(n, np.int64)
     fill = start[:-1].copy()
     for k in range(n):
-        idx[fill[band[k]]] = k
+        order[fill[band[k]]] = k
         fill[band[k]] += 1
+    vals = np.empty(n, np.float64)
     for b in range(nb):
-        rows = idx[start[b]:start[b + 1]]
-        joint = 0
-        for k in rows:
-            ok = True
-            for j in range(nd):
-                if not (a[k, j] == a[k, j]):
-                    ok = False
-            if ok:
-                joint += 1
+        only_whole = joint[b] >= min_samples
         for j in range(nd):
-            vals = np.empty(rows.size, np.float64)
             m = 0
-            for k in rows:
+            for k in order[start[b]:start[b + 1]]:
                 x = a[k, j]
-                if not (x == x):
-                    continue
-                if joint >= min_samples:
-                    ok = True
-                    for jj in range(nd):
-                        if not (a[k, jj] == a[k, jj]):
-                            ok = False
-                    if not ok:
-                        continue
-                vals[m] = x
-                m += 1
+                if x == x and (whole[k] or not only_whole):
+                    vals[m] = x
+                    m += 1
             if m < min_samples:
                 continue
             c = int(trim * m)
