@@ -313,22 +313,23 @@ def _curvatures_rows(stack, level, sig_level, sig_n, inv_f, steps, y_lo, y_hi, k
             if not (c == c and a == a and b == b and t == t and d == d and tl == tl and tr == tr
                     and bl == bl and br == br):
                 continue
-            pitch = c * inv_f * h                  # metres per stencil step at this depth
-            p = (b - a) / (2.0 * pitch)
-            q = (d - t) / (2.0 * pitch)
-            r = (a - 2.0 * c + b) / (pitch * pitch)
-            tt = (t - 2.0 * c + d) / (pitch * pitch)
-            sxy = (br - bl - tr + tl) / (4.0 * pitch * pitch)
-            w = np.sqrt(1.0 + p * p + q * q)
+            ip = 1.0 / (c * inv_f * h)             # stencil steps per metre at this depth
+            ip2 = ip * ip
+            p = 0.5 * (b - a) * ip
+            q = 0.5 * (d - t) * ip
+            r = (a - 2.0 * c + b) * ip2
+            tt = (t - 2.0 * c + d) * ip2
+            sxy = 0.25 * (br - bl - tr + tl) * ip2
+            iden = 1.0 / (1.0 + p * p + q * q)     # 1 / (E G - F^2) = 1 / w^2
+            iw = np.sqrt(iden)
             E = 1.0 + p * p
             F = p * q
             G = 1.0 + q * q
-            Lf = r / w
-            Mf = sxy / w
-            Nf = tt / w
-            den = E * G - F * F
-            K = (Lf * Nf - Mf * Mf) / den
-            Hm = (E * Nf - 2.0 * F * Mf + G * Lf) / (2.0 * den)
+            Lf = r * iw
+            Mf = sxy * iw
+            Nf = tt * iw
+            K = (Lf * Nf - Mf * Mf) * iden
+            Hm = 0.5 * (E * Nf - 2.0 * F * Mf + G * Lf) * iden
             disc = Hm * Hm - K
             if disc < 0.0:
                 disc = 0.0
@@ -337,7 +338,7 @@ def _curvatures_rows(stack, level, sig_level, sig_n, inv_f, steps, y_lo, y_hi, k
             P[y, x] = p
             Q[y, x] = q
             sg = sig_level[l]
-            KN[y, x] = 0.244 * sig_n[y, x] / (sg * sg * sg * (c * inv_f) ** 2)
+            KN[y, x] = 0.244 * sig_n[y, x] * (ip2 * h * h) / (sg * sg * sg)
     return 0
 
 
@@ -648,62 +649,47 @@ def local_noise(depth_m: np.ndarray, window_px: int = 7) -> np.ndarray:
     return out
 
 
-@numba.njit(cache=True, nogil=True)
 def _nan_box_mean(a, w, residual):
     """NaN-aware w x w box mean of ``a`` (H, W) float32 (mean of the valid pixels in the window,
     the image outside counts as invalid; NaN where ``a`` is NaN); with ``residual`` the squared
-    difference of ``a`` from that mean instead. Separable running sums (float64)."""
+    difference of ``a`` from that mean instead. The window sums of the values (0 at invalid) and
+    of the validity are OpenCV box filters (float64 running sums inside)."""
+    v, m = _value_and_weight(a)
+    s = cv2.boxFilter(v, -1, (w, w), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    c = cv2.boxFilter(m, -1, (w, w), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    return _window_mean(a, s, c, residual)
+
+
+@numba.njit(cache=True, nogil=True)
+def _value_and_weight(a):
+    """(H, W) float32 NaN-invalid -> its values with 0 at invalid, and its validity (1 / 0), float32."""
     H, W = a.shape
-    r = w // 2
-    rn = np.zeros((H, W), np.float64)
-    rd = np.zeros((H, W), np.float64)
+    v = np.empty((H, W), np.float32)
+    m = np.empty((H, W), np.float32)
     for y in range(H):
-        sn = 0.0
-        sd = 0.0
-        for x in range(min(r, W)):
-            v = a[y, x]
-            if v == v:
-                sn += v
-                sd += 1.0
         for x in range(W):
-            xa = x + r
-            if xa < W:
-                v = a[y, xa]
-                if v == v:
-                    sn += v
-                    sd += 1.0
-            xr = x - r - 1
-            if xr >= 0:
-                v = a[y, xr]
-                if v == v:
-                    sn -= v
-                    sd -= 1.0
-            rn[y, x] = sn
-            rd[y, x] = sd
-    out = np.full((H, W), np.nan, np.float32)
-    cn = np.zeros(W, np.float64)
-    cd = np.zeros(W, np.float64)
-    for y in range(min(r, H)):
-        for x in range(W):
-            cn[x] += rn[y, x]
-            cd[x] += rd[y, x]
+            t = a[y, x]
+            ok = t == t
+            v[y, x] = t if ok else np.float32(0.0)
+            m[y, x] = np.float32(1.0) if ok else np.float32(0.0)
+    return v, m
+
+
+@numba.njit(cache=True, nogil=True)
+def _window_mean(a, s, c, residual):
+    """Per pixel of ``a``: the window sum ``s`` over its valid count ``c`` (or with ``residual``
+    the squared difference of ``a`` from it); NaN where ``a`` is NaN or the window has no valid pixel."""
+    H, W = a.shape
+    out = np.empty((H, W), np.float32)
     for y in range(H):
-        ya = y + r
-        yr = y - r - 1
         for x in range(W):
-            if ya < H:
-                cn[x] += rn[ya, x]
-                cd[x] += rd[ya, x]
-            if yr >= 0:
-                cn[x] -= rn[yr, x]
-                cd[x] -= rd[yr, x]
-            v = a[y, x]
-            if v == v and cd[x] > 0.5:
-                m = cn[x] / cd[x]
-                if residual:
-                    out[y, x] = (v - m) * (v - m)
-                else:
-                    out[y, x] = max(m, 0.0)     # a sum of squares (running sums can round below 0)
+            t = a[y, x]
+            if t == t and c[y, x] > 0.5:
+                mean = s[y, x] / c[y, x]
+                # a mean of squares can round below 0
+                out[y, x] = (t - mean) * (t - mean) if residual else max(mean, np.float32(0.0))
+            else:
+                out[y, x] = np.nan
     return out
 
 
