@@ -12,6 +12,7 @@ import importlib
 import logging
 import sys
 
+from .allocator import keep_frame_buffers
 from .errors import GrapeYieldError
 
 #: Subcommand modules under grape_yield_ros.commands, in help order.
@@ -63,6 +64,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
                         format="%(levelname)s %(name)s: %(message)s")
+    keep_frame_buffers()
     try:
         return int(args._run(args) or 0)
     except GrapeYieldError as exc:

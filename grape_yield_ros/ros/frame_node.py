@@ -191,11 +191,13 @@ def spin_node(factory, args=None) -> int:
     import rclpy
     from rclpy.executors import ExternalShutdownException
 
+    from ..allocator import keep_frame_buffers
     from ..errors import GrapeYieldError
     from .dds import apply_loopback_env
 
     apply_loopback_env()  # DDS on this machine unless the user chose their own set-up
     dump_stacks_on_sigusr1()
+    keep_frame_buffers()
     rclpy.init(args=args)
     node = None
     try:
