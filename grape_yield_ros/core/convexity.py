@@ -445,6 +445,9 @@ def curvature_maps(depth_m: np.ndarray, focal_px: float, radius_m: float, *, sig
     if H < 3 or W < 3 or not np.isfinite(cut).any():
         nanmap = np.full((H, W), np.nan, np.float32)
         return nanmap, nanmap.copy(), nanmap.copy(), nanmap.copy(), cut, nanmap.copy()
+    # the noise map (independent of the levels and the smoothing) is made on a second core meanwhile
+    # (numba and OpenCV release the GIL)
+    noise = worker_pool().submit(local_noise, cut)
     nlev = 16
     # level l: r_px = R f / z within a factor LEVEL_STEP^(1/2) of R0 * LEVEL_STEP^l
     zb = radius_m * focal_px / (_R0_PX * _LEVEL_STEP ** (np.arange(nlev + 1) - 0.5))
@@ -457,8 +460,6 @@ def curvature_maps(depth_m: np.ndarray, focal_px: float, radius_m: float, *, sig
     lut = np.full(nlev + 1, -1, np.int8)
     lut[used] = np.arange(len(used))
     level = lut[lev]
-    # the noise map (independent of the smoothing) is made on a second core meanwhile (numba nogil)
-    noise = worker_pool().submit(local_noise, cut)
     moments = _split4(cut)
     # only each level's box (plus margin) is filled; its pixels and their neighbours lie inside it
     stack = np.empty((max(1, len(used)), H, W), np.float32)
@@ -592,18 +593,35 @@ def block_noise(depth_m: np.ndarray, block_px: int = 8) -> np.ndarray:
     H, W = d.shape
     b = int(block_px)
     nby, nbx = -(-H // b), -(-W // b)
-    r = np.full((nby * b, nbx * b), np.nan, np.float32)       # padded to whole blocks
-    r[:H, :W] = _immerkaer(d, 1)
+    # the blocks' quartiles in two bands of block rows, the upper on the worker thread meanwhile
+    # (numba and numpy's sort release the GIL)
+    sig = np.empty((nby, nbx), np.float32)
+    k = nby // 2
+    job = worker_pool().submit(_band_quartiles, d, b, 0, k, sig) if k else None
+    _band_quartiles(d, b, k, nby, sig)
+    if job is not None:
+        job.result()
+    return _spread_medians(sig, H, W, b)
+
+
+def _band_quartiles(d, b, by0, by1, sig) -> None:
+    """:func:`block_noise`'s per-block noise of the block rows ``by0..by1-1`` into ``sig`` (NaN
+    where a block has fewer than 8 valid values)."""
+    H, W = d.shape
+    nbx = sig.shape[1]
+    y0, y1 = by0 * b, min(H, by1 * b)
+    lo, hi = max(0, y0 - 1), min(H, y1 + 1)      # the operator's taps reach one row out
+    r = np.full(((by1 - by0) * b, nbx * b), np.nan, np.float32)       # padded to whole blocks
+    r[:y1 - y0, :W] = _immerkaer(d[lo:hi], 1)[y0 - lo:y1 - lo]
     # each block's values sorted (numpy's vectorised sort puts the invalid, NaN, last)
-    blocks = np.sort(r.reshape(nby, b, nbx, b).transpose(0, 2, 1, 3).reshape(nby, nbx, b * b), axis=2)
-    return _block_medians(blocks, H, W, b, np.float32(1.0 / IMMERKAER_Q1))
+    blocks = np.sort(r.reshape(by1 - by0, b, nbx, b).transpose(0, 2, 1, 3).reshape(by1 - by0, nbx, b * b), axis=2)
+    sig[by0:by1] = _block_quartiles(blocks, np.float32(1.0 / IMMERKAER_Q1))
 
 
 @numba.njit(cache=True, nogil=True)
-def _block_medians(blocks, H, W, b, scale):
+def _block_quartiles(blocks, scale):
     """From each block's sorted values (``blocks`` (nby, nbx, b*b), NaN invalid, last): the lower
-    quartile x ``scale`` where at least 8 are valid, then the median over each block and its 8
-    neighbours that have one (0 where none has), spread over the block's pixels: (H, W) float32."""
+    quartile x ``scale`` where at least 8 are valid, else NaN: (nby, nbx) float32."""
     nby, nbx, nn = blocks.shape
     sig = np.full((nby, nbx), np.nan, np.float32)
     for i in range(nby):
@@ -613,6 +631,14 @@ def _block_medians(blocks, H, W, b, scale):
                 n += 1
             if n >= 8:
                 sig[i, j] = blocks[i, j, n // 4] * scale
+    return sig
+
+
+@numba.njit(cache=True, nogil=True)
+def _spread_medians(sig, H, W, b):
+    """The median of each block's value in ``sig`` (nby, nbx) and its 8 neighbours' that are not NaN
+    (0 where none is), spread over the block's pixels: (H, W) float32."""
+    nby, nbx = sig.shape
     out = np.empty((H, W), np.float32)
     nb = np.empty(9, np.float32)
     for by in range(nby):

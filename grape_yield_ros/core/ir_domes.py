@@ -51,7 +51,7 @@ import cv2
 import numpy as np
 from numba import njit
 
-from .convexity import IMMERKAER_Q1, immerkaer
+from .convexity import IMMERKAER_Q1, immerkaer, worker_pool
 from .registration import backproject, project
 from .types import CameraModel
 
@@ -586,6 +586,21 @@ def find_candidates(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radiu
     return out
 
 
+def _fit_domes_split(a, d, claim, xs, ys, rs, R, search, min_valid) -> np.ndarray:
+    """:func:`_fit_domes` of the candidates ``xs, ys, rs`` -> (n, 12): the candidates are
+    independent (``claim`` is only read), so the worker thread fits a first run of them meanwhile,
+    split where the two halves' costs (~ r^4: the disk's pixels times the search grid's) are equal."""
+    fit = np.zeros((xs.size, 12))
+    args = (R, search, OCCLUDER_RADII, BEHIND_RADII, MIN_OWN, min_valid, CLAIM_RADII)
+    cost = np.cumsum(np.asarray(rs, np.float64) ** 4)
+    k = int(np.searchsorted(cost, 0.5 * cost[-1])) if xs.size > 1 else 0
+    job = worker_pool().submit(_fit_domes, a, d, claim, xs[:k], ys[:k], rs[:k], *args, fit[:k]) if k else None
+    _fit_domes(a, d, claim, xs[k:], ys[k:], rs[k:], *args, fit[k:])
+    if job is not None:
+        job.result()
+    return fit
+
+
 def fit_candidates(cand: DomeCandidates, cam: CameraModel, *, min_ncc: float = 0.6, max_residual: float = 0.22,
                    min_valid: float = 0.85, max_behind: float = 0.3, search_radii: float = 0.6,
                    apply_distortion: bool = True, known_m: np.ndarray | None = None,
@@ -617,9 +632,8 @@ def fit_candidates(cand: DomeCandidates, cam: CameraModel, *, min_ncc: float = 0
             # two found ones)
             if not todo.size:
                 break
-            fit = np.zeros((todo.size, 12))
-            _fit_domes(a, d, claim, xs[todo], ys[todo], rs[todo], R_s, float(search_radii),
-                       OCCLUDER_RADII, BEHIND_RADII, MIN_OWN, float(min_valid), CLAIM_RADII, fit)
+            fit = _fit_domes_split(a, d, claim, xs[todo], ys[todo], rs[todo], R_s, float(search_radii),
+                                   float(min_valid))
             with np.errstate(invalid="ignore", divide="ignore"):
                 snr = fit[:, 7] / cand.noise[np.clip(fit[:, 5], 0, H - 1).astype(np.int64),
                                              np.clip(fit[:, 4], 0, W - 1).astype(np.int64)]
