@@ -50,6 +50,7 @@ def run_graph(detector: str, cloud: bool, extra_params: list[str], passes: int, 
     from ..resources import config_file
     from ..ros import graph as G
     from ..ros.dds import loopback_env
+    from ..ros.frame_node import freeze_startup_objects
     from ..ros.replay import Recorder, Replayer, wait_for_graph
 
     domain = 150 + os.getpid() % 80 if domain is None else int(domain)
@@ -86,6 +87,8 @@ def run_graph(detector: str, cloud: bool, extra_params: list[str], passes: int, 
             from ..errors import GrapeYieldError
             raise GrapeYieldError(f"the graph did not come up in 90 s (node exit codes: "
                                   f"{ {n: p.poll() for n, p in procs.items()} })")
+        # the harness' own garbage collections would delay the stamps it takes (as the graph's nodes do)
+        freeze_startup_objects()
         n_frames = len(rep.frame_stamps())
         rss = []
         t_start = time.monotonic()

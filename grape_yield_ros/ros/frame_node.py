@@ -165,6 +165,17 @@ def dump_stacks_on_sigusr1() -> None:
         faulthandler.register(signal.SIGUSR1, all_threads=True)
 
 
+def freeze_startup_objects() -> None:
+    """Collect, then take every object alive now (the imported modules, the compiled kernels, the
+    nodes just built) out of the cyclic garbage collector's reach (``gc.freeze``). A full
+    collection otherwise walks them all, a pause of tens of milliseconds in the middle of a frame
+    every few seconds; after this it walks only what the frames made since."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+
+
 #: the longest an executor waits before it looks again whether the context was shut down (s)
 SHUTDOWN_POLL_S = 0.5
 
@@ -202,6 +213,7 @@ def spin_node(factory, args=None) -> int:
     node = None
     try:
         node = factory()
+        freeze_startup_objects()
         spin_until_shutdown(node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass

@@ -82,7 +82,7 @@ def run_in_process(names: list[str], args: list[str], executor: str = "single", 
 
     from ..errors import GrapeYieldError
     from .dds import apply_loopback_env
-    from .frame_node import dump_stacks_on_sigusr1, quiet_teardown, spin_until_shutdown
+    from .frame_node import dump_stacks_on_sigusr1, freeze_startup_objects, quiet_teardown, spin_until_shutdown
 
     apply_loopback_env()
     dump_stacks_on_sigusr1()
@@ -98,6 +98,7 @@ def run_in_process(names: list[str], args: list[str], executor: str = "single", 
             ex.add_node(node)
         if ready is not None:
             ready(nodes)
+        freeze_startup_objects()
         spin_until_shutdown(executor=ex)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
