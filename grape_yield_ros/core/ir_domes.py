@@ -684,15 +684,18 @@ def ir_domes(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radius_m: fl
 def new_berries(centres_m: np.ndarray, have_m: np.ndarray, min_distance_m: float) -> np.ndarray:
     """Indices of the finite ``centres_m`` (in order) farther than ``min_distance_m`` from every
     finite centre in ``have_m`` and from every earlier one taken."""
-    taken: list[int] = []
+    c = np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)
     have = np.asarray(have_m, dtype=np.float64).reshape(-1, 3)
-    pool = [have[np.all(np.isfinite(have), axis=1)]]
-    for i, c in enumerate(np.asarray(centres_m, dtype=np.float64).reshape(-1, 3)):
-        if not np.all(np.isfinite(c)):
-            continue
-        allc = np.vstack(pool)
-        if len(allc) and np.min(np.linalg.norm(allc - c, axis=1)) < min_distance_m:
-            continue
-        taken.append(i)
-        pool.append(c[None])
+    have = have[np.all(np.isfinite(have), axis=1)]
+    ok = np.all(np.isfinite(c), axis=1)
+    if len(have) and ok.any():
+        ok[ok] = np.linalg.norm(c[ok][:, None, :] - have[None], axis=2).min(axis=1) >= min_distance_m
+    idx = np.flatnonzero(ok)
+    near = np.linalg.norm(c[idx][:, None, :] - c[idx][None], axis=2) < min_distance_m
+    taken: list[int] = []
+    blocked = np.zeros(idx.size, bool)      # near an earlier one taken
+    for k in range(idx.size):
+        if not blocked[k]:
+            taken.append(int(idx[k]))
+            blocked |= near[k]
     return np.asarray(taken, dtype=np.int64)
