@@ -421,3 +421,22 @@ def test_occluded_fraction_matches_a_ray_cast_count():
         hit = disk & np.isfinite(front)
         assert g == pytest.approx((near & hit).sum() / hit.sum(), abs=0.01)
     assert 0.35 < got[0] < 0.5 and got[1] == 0.0              # the left half, less its edge column
+
+
+def test_work_handed_to_the_worker_from_the_worker_itself_runs_inline():
+    # the depth stage's helpers hand halves of their work to the shared worker thread; called on
+    # that thread (a stage run from it), waiting on its own queue would hang for ever
+    import threading
+
+    from grape_yield_ros.core.convexity import worker_pool
+
+    def where():
+        return threading.current_thread().name
+
+    def nested():
+        return where(), worker_pool().submit(where).result(timeout=10)
+
+    outer, inner = worker_pool().submit(nested).result(timeout=20)
+    assert outer == inner != threading.current_thread().name
+    d = _holey_map(4, (96, 128))
+    assert np.array_equal(worker_pool().submit(block_noise, d).result(timeout=60), block_noise(d))

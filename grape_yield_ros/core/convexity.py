@@ -400,12 +400,31 @@ def _smooth_group(w, members, moments, cut, lev, steps, stack):
 _POOL: dict = {}
 
 
+class _Inline:
+    """An executor that runs what it is given at once, in the calling thread."""
+
+    @staticmethod
+    def submit(fn, *args, **kw):
+        import concurrent.futures
+
+        f = concurrent.futures.Future()
+        try:
+            f.set_result(fn(*args, **kw))
+        except BaseException as exc:  # handed to whoever asks for the result, as a pool would
+            f.set_exception(exc)
+        return f
+
+
 def worker_pool(name: str = "convexity"):
     """One worker thread per process and name, shared, for the work that overlaps the calling
     thread's (the depth stage's budget is 2 cores); made anew in a forked child (threads do not
-    survive a fork)."""
+    survive a fork). Asked for from that worker thread itself, an executor that runs the work
+    inline (the worker waiting on its own queue would never return)."""
     import os
+    import threading
 
+    if threading.current_thread().name.startswith(name + "_"):
+        return _Inline
     key = (os.getpid(), name)
     if key not in _POOL:
         import concurrent.futures
