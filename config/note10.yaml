@@ -103,6 +103,7 @@
       claim_radii: 1.0
       ray_claim_radii: 0.5
       ray_claim_front_radii: 3.0
+      image_claim_radii: 0.5
       support_radii: 4.0
       patch_radii: 3.0
       patch_min_neighbours: 3

@@ -90,6 +90,32 @@ def test_a_box_on_a_half_hidden_berry_claims_the_depth_berry_behind_it_on_its_li
         assert "fused" not in out.source.tolist()
 
 
+
+def test_a_box_whose_snapped_centre_went_astray_claims_the_depth_berry_at_its_image_centre():
+    """Correlated depth noise gives the surface false slopes: the snapped centre of a box can end
+    a radius or two off (here 0.9 R across and 1.2 R in front), too far for the 3D claims, while
+    the box's centre in the image is where the depth berry projects. One berry, not two. A depth
+    berry of the neighbouring berry (2 image radii away) is not claimed."""
+    R, f = 0.007, 1000.0
+
+    def proj(c):
+        return f * c[:2] / c[2] + 500.0
+    berry = np.array([0.01, 0.0, 0.30])
+    other = berry + [2.0 * R, 0.0, 0.0]
+    astray = berry + [0.9 * R, 0.0, -1.2 * R]
+    depth = Berries(np.array([berry, other]), R, np.array([proj(berry), proj(other)]), 1.0, "peak")
+    box = Berries(astray[None], R, proj(berry)[None] + [0.1 * R * f / 0.3, 0.0], 0.9, "yolo")
+    out = fuse(box, depth, R, FusionParams(knn_k=0), colour_focal_px=f)
+    assert sorted(out.source.tolist()) == ["fused", "peak"]
+    np.testing.assert_allclose(out.centres_m[out.source == "fused"][0], berry)
+    # without the colour camera's focal length, or switched off: two berries for one
+    for kw, params in (({}, FusionParams(knn_k=0)),
+                       ({"colour_focal_px": f}, FusionParams(knn_k=0, image_claim_radii=0.0))):
+        assert sorted(fuse(box, depth, R, params, **kw).source.tolist()) == ["peak", "peak", "yolo"]
+    # a box on the neighbour's side, nearer the neighbour than half its image radius: not this berry's
+    side = Berries(astray[None], R, proj(berry)[None] + [0.6 * R * f / 0.3, 0.0], 0.9, "yolo")
+    assert "fused" not in fuse(side, depth, R, FusionParams(knn_k=0), colour_focal_px=f).source.tolist()
+
 def test_boxes_in_a_row_along_a_cane_are_no_bunch():
     from grape_yield_ros.core.fusion import in_a_patch
 

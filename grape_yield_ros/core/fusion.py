@@ -21,7 +21,9 @@ has registered depth at less than ``snapping.min_depth_fill`` of its points
    such pairs are one berry, ``source`` ``fused``, at the depth stage's sphere centre; then an
    unpaired YOLO berry claims an unclaimed depth berry behind it on its line of sight
    (``fusion.ray_claim_radii``, ``fusion.ray_claim_front_radii``: a box on a half-hidden berry
-   snaps onto the berry in front of it);
+   snaps onto the berry in front of it); then one still unpaired claims an unclaimed depth berry
+   whose centre projects near the box's centre in the colour image (``fusion.image_claim_radii``
+   of the berry's image radius: the box is measured, its snapped centre derived);
 3. depth berries no YOLO berry claims are added (``source`` ``peak``); YOLO berries that claim
    none stay (``source`` ``yolo``) where a depth berry lies within ``fusion.support_radii``
    radii, or where other boxes around it spread over a surface (:func:`in_a_patch`): a berry
@@ -230,9 +232,11 @@ def merge_converged(yolo: Berries, prior_radius_m: float, params: FusionParams) 
     return yolo.take(_merge_close(yolo.centres_m, yolo.score, params.merge_radii * prior_radius_m))
 
 
-def fuse(yolo: Berries, depth: Berries, prior_radius_m: float, params: FusionParams) -> Berries:
+def fuse(yolo: Berries, depth: Berries, prior_radius_m: float, params: FusionParams,
+         colour_focal_px: float = 0.0) -> Berries:
     """One berry set from snapped, merged YOLO berries (:func:`merge_converged`) and depth berries
-    (module docstring, steps 2-4)."""
+    (module docstring, steps 2-4). ``colour_focal_px``: the colour camera's focal length (px), for
+    the claim in the image (0: none)."""
     R = prior_radius_m
     ny, nd = len(yolo), len(depth)
     claimed_by = np.full(nd, -1)
@@ -247,6 +251,9 @@ def fuse(yolo: Berries, depth: Berries, prior_radius_m: float, params: FusionPar
                 pair_of[i], claimed_by[j] = j, i
         if params.ray_claim_radii > 0 and np.any(pair_of < 0) and np.any(claimed_by < 0):
             _claim_along_rays(yolo.centres_m, depth.centres_m, pair_of, claimed_by, R, params)
+        if params.image_claim_radii > 0 and colour_focal_px > 0 and np.any(pair_of < 0) and np.any(claimed_by < 0):
+            _claim_in_image(yolo.uv_color, depth.uv_color, depth.centres_m[:, 2], pair_of, claimed_by,
+                            R * colour_focal_px, params.image_claim_radii)
     both = pair_of >= 0
     parts = []
     if np.any(both):
@@ -293,6 +300,27 @@ def _claim_along_rays(yc: np.ndarray, dc: np.ndarray, pair_of: np.ndarray, claim
     ok = ((lateral <= params.ray_claim_radii * R) & (along <= params.ray_claim_front_radii * R)
           & (along >= -params.claim_radii * R))
     for flat in np.argsort(np.where(ok, lateral, np.inf), axis=None, kind="stable"):
+        a, b = divmod(int(flat), dj.size)
+        if not ok[a, b]:
+            break
+        if pair_of[yi[a]] < 0 and claimed_by[dj[b]] < 0:
+            pair_of[yi[a]], claimed_by[dj[b]] = dj[b], yi[a]
+
+
+def _claim_in_image(uv_y: np.ndarray, uv_d: np.ndarray, z_d: np.ndarray, pair_of: np.ndarray,
+                    claimed_by: np.ndarray, r_f: float, radii: float) -> None:
+    """Step 2's third pass, in place: an unpaired YOLO box claims the unclaimed depth berry whose
+    centre projects within ``radii`` of the berry's image radius (``r_f / z``: radius times the
+    colour focal length, over the depth) of the box's centre, nearest first. The box is the
+    berry's image, measured; its snapped 3D centre is derived, and where the depth's noise gives
+    the surface false slopes, gradient descent can end a radius or two off. No other berry's
+    centre projects so near the centre of a berry that is seen (it would be hidden behind it)."""
+    yi = np.flatnonzero(pair_of < 0)
+    dj = np.flatnonzero(claimed_by < 0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        rel = np.linalg.norm(uv_y[yi][:, None, :] - uv_d[dj][None, :, :], axis=2) / (r_f / z_d[dj])[None, :]
+    ok = rel <= radii                     # NaN (no projection, no depth) is never near
+    for flat in np.argsort(np.where(ok, rel, np.inf), axis=None, kind="stable"):
         a, b = divmod(int(flat), dj.size)
         if not ok[a, b]:
             break

@@ -417,6 +417,9 @@ class FusionParams(StageParams):
                                    hi=10.0)
     ray_claim_front_radii: float = param(3.0, "--detector fused: ... with the YOLO berry's centre in front of the "
                                               "depth berry's by at most this many radii", lo=0.0, hi=100.0)
+    image_claim_radii: float = param(0.5, "--detector fused: then an unpaired YOLO box claims an unclaimed depth "
+                                          "berry whose centre projects within this fraction of the berry's image "
+                                          "radius of the box's centre (colour image); 0 = off", lo=0.0, hi=2.0)
     support_radii: float = param(4.0, "--detector fused: a YOLO berry that no depth berry confirms is kept only "
                                       "where a depth berry lies within this many radii (it is in a bunch); 0 = "
                                       "keep them all", lo=0.0, hi=1000.0)

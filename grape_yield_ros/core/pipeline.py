@@ -201,7 +201,8 @@ class Pipeline:
                                               self.params.snapping)
             berries = merge_converged(berries, R, self.params.fusion)
             if self.detector == "fused":
-                berries = fuse(berries, depth_berries, R, self.params.fusion)
+                cam_c = self.registration(frame.calibration).calib.color
+                berries = fuse(berries, depth_berries, R, self.params.fusion, 0.5 * (cam_c.fx + cam_c.fy))
         fp = self.params.fusion
         back = background_bunches(berries.centres_m, fp.bunch_link_radii * R, fp.background_behind_m)
         return berries.take(~back) if back.any() else berries
