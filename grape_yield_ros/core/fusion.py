@@ -299,12 +299,7 @@ def _claim_along_rays(yc: np.ndarray, dc: np.ndarray, pair_of: np.ndarray, claim
     lateral = np.linalg.norm(rel - along[..., None] * ray[None], axis=2)
     ok = ((lateral <= params.ray_claim_radii * R) & (along <= params.ray_claim_front_radii * R)
           & (along >= -params.claim_radii * R))
-    for flat in np.argsort(np.where(ok, lateral, np.inf), axis=None, kind="stable"):
-        a, b = divmod(int(flat), dj.size)
-        if not ok[a, b]:
-            break
-        if pair_of[yi[a]] < 0 and claimed_by[dj[b]] < 0:
-            pair_of[yi[a]], claimed_by[dj[b]] = dj[b], yi[a]
+    _pair_greedily(np.where(ok, lateral, np.inf), yi, dj, pair_of, claimed_by)
 
 
 def _claim_in_image(uv_y: np.ndarray, uv_d: np.ndarray, z_d: np.ndarray, pair_of: np.ndarray,
@@ -320,9 +315,17 @@ def _claim_in_image(uv_y: np.ndarray, uv_d: np.ndarray, z_d: np.ndarray, pair_of
     with np.errstate(invalid="ignore", divide="ignore"):
         rel = np.linalg.norm(uv_y[yi][:, None, :] - uv_d[dj][None, :, :], axis=2) / (r_f / z_d[dj])[None, :]
     ok = rel <= radii                     # NaN (no projection, no depth) is never near
-    for flat in np.argsort(np.where(ok, rel, np.inf), axis=None, kind="stable"):
+    _pair_greedily(np.where(ok, rel, np.inf), yi, dj, pair_of, claimed_by)
+
+
+
+def _pair_greedily(cost: np.ndarray, yi: np.ndarray, dj: np.ndarray, pair_of: np.ndarray,
+                   claimed_by: np.ndarray) -> None:
+    """In place: the YOLO berries ``yi`` and depth berries ``dj`` paired by ascending ``cost``
+    (len(yi), len(dj)) (inf: never), each at most once."""
+    for flat in np.argsort(cost, axis=None, kind="stable"):
         a, b = divmod(int(flat), dj.size)
-        if not ok[a, b]:
+        if not np.isfinite(cost[a, b]):
             break
         if pair_of[yi[a]] < 0 and claimed_by[dj[b]] < 0:
             pair_of[yi[a]], claimed_by[dj[b]] = dj[b], yi[a]
