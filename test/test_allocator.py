@@ -38,4 +38,3 @@ def test_frames_reuse_their_memory_once_the_thresholds_are_set():
         pytest.skip("this C library has no mallopt")
     # a 640x576 frame's arrays are some 10 MB (2500 pages): at most a few new pages a frame
     assert float(out) < 100, out
-
