@@ -154,3 +154,32 @@ def test_background_bunches_are_those_behind_the_largest():
     assert back.tolist() == [False] * (30 + 6) + [True] * 20 + [False] * 8
     assert not background_bunches(c, 2.5 * R, 0.0).any()
     assert not background_bunches(c[:1], 2.5 * R, 0.1).any()
+
+
+def test_the_greedy_merge_and_pairing_match_their_brute_force_definitions():
+    # the fast versions (a k-d tree for the merge, only the candidate pairs sorted) must pick
+    # exactly what the plain greedy loops over every point and every pair pick
+    from grape_yield_ros.core.fusion import _merge_close, _pair_greedily
+
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        n, m = int(rng.integers(0, 40)), int(rng.integers(0, 40))
+        c = rng.random((n, 3)) * 0.05
+        score = rng.integers(0, 4, n).astype(float)           # ties too
+        kept = []
+        for i in np.argsort(-score, kind="stable"):
+            if not kept or np.min(np.linalg.norm(c[kept] - c[i], axis=1)) > 0.007:
+                kept.append(int(i))
+        assert _merge_close(c, score, 0.007).tolist() == sorted(kept)
+        cost = np.round(rng.random((n, m)) * 10) / 10              # ties too
+        cost[cost > 0.6] = np.inf
+        want_p, want_c = np.full(n, -1), np.full(m, -1)
+        for flat in np.argsort(cost, axis=None, kind="stable"):
+            a, b = divmod(int(flat), m)
+            if not np.isfinite(cost[a, b]):
+                break
+            if want_p[a] < 0 and want_c[b] < 0:
+                want_p[a], want_c[b] = b, a
+        pair_of, claimed_by = np.full(n, -1), np.full(m, -1)
+        _pair_greedily(cost, np.arange(n), np.arange(m), pair_of, claimed_by)
+        assert pair_of.tolist() == want_p.tolist() and claimed_by.tolist() == want_c.tolist()

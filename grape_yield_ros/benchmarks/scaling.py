@@ -312,6 +312,7 @@ def berry_curves(stages, quick: bool, params, calib) -> list[dict]:
     del bg
     reg = Registration(calib, params.registration)
     prior = params.berry.prior_radius_mm * 1e-3
+    f_c = 0.5 * (calib.color.fx + calib.color.fy)         # the pipeline's image claim (fusion)
     by_method = {m: params.replace(**{"sizing.method": m}) for m in ("depth", "grown")}
 
     def stage_fn(stage, s):
@@ -323,7 +324,7 @@ def berry_curves(stages, quick: bool, params, calib) -> list[dict]:
         if stage == "snapping":
             return lambda: snapped_yolo_berries(s.det, s.depth, s.smoothed, reg, prior, params.snapping)
         s.snapped = snapped_yolo_berries(s.det, s.depth, s.smoothed, reg, prior, params.snapping)[0]
-        return lambda: fuse(merge_converged(s.snapped, prior, params.fusion), s.peaks, prior, params.fusion)
+        return lambda: fuse(merge_converged(s.snapped, prior, params.fusion), s.peaks, prior, params.fusion, f_c)
 
     figs = []
     for stage in stages:

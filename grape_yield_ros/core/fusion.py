@@ -180,12 +180,19 @@ def snapped_yolo_berries(det, depth: np.ndarray, sm: np.ndarray, reg: Registrati
 
 def _merge_close(centres: np.ndarray, score: np.ndarray, dist: float) -> np.ndarray:
     """Indices kept after merging points within ``dist`` of a better-scored kept one (greedy)."""
+    from scipy.spatial import cKDTree
+
     order = np.argsort(-score, kind="stable")
-    kept: list[int] = []
+    kept = np.zeros(len(centres), bool)
+    finite = np.all(np.isfinite(centres), axis=1)
+    near = cKDTree(centres[finite]).query_ball_point(centres[finite], dist) if finite.any() else []
+    idx = np.flatnonzero(finite)
+    nb = dict(zip(idx.tolist(), ([int(idx[k]) for k in n] for n in near)))
     for i in order:
-        if not kept or np.min(np.linalg.norm(centres[kept] - centres[i], axis=1)) > dist:
-            kept.append(int(i))
-    return np.array(sorted(kept), dtype=np.int64)
+        i = int(i)
+        if not any(kept[j] for j in nb.get(i, ())):
+            kept[i] = True
+    return np.flatnonzero(kept)
 
 
 def in_a_patch(centres: np.ndarray, which: np.ndarray, radius: float, min_neighbours: int,
@@ -243,12 +250,8 @@ def fuse(yolo: Berries, depth: Berries, prior_radius_m: float, params: FusionPar
     pair_of = np.full(ny, -1)
     if ny and nd:
         dist = np.linalg.norm(yolo.centres_m[:, None, :] - depth.centres_m[None, :, :], axis=2)
-        for flat in np.argsort(dist, axis=None, kind="stable"):
-            i, j = divmod(int(flat), nd)
-            if dist[i, j] > params.claim_radii * R:
-                break
-            if pair_of[i] < 0 and claimed_by[j] < 0:
-                pair_of[i], claimed_by[j] = j, i
+        _pair_greedily(np.where(dist <= params.claim_radii * R, dist, np.inf), np.arange(ny), np.arange(nd),
+                       pair_of, claimed_by)
         if params.ray_claim_radii > 0 and np.any(pair_of < 0) and np.any(claimed_by < 0):
             _claim_along_rays(yolo.centres_m, depth.centres_m, pair_of, claimed_by, R, params)
         if params.image_claim_radii > 0 and colour_focal_px > 0 and np.any(pair_of < 0) and np.any(claimed_by < 0):
@@ -322,11 +325,11 @@ def _claim_in_image(uv_y: np.ndarray, uv_d: np.ndarray, z_d: np.ndarray, pair_of
 def _pair_greedily(cost: np.ndarray, yi: np.ndarray, dj: np.ndarray, pair_of: np.ndarray,
                    claimed_by: np.ndarray) -> None:
     """In place: the YOLO berries ``yi`` and depth berries ``dj`` paired by ascending ``cost``
-    (len(yi), len(dj)) (inf: never), each at most once."""
-    for flat in np.argsort(cost, axis=None, kind="stable"):
-        a, b = divmod(int(flat), dj.size)
-        if not np.isfinite(cost[a, b]):
-            break
+    (len(yi), len(dj)) (inf: never), each at most once (ties: in row-major order)."""
+    flat = cost.ravel()
+    cand = np.flatnonzero(np.isfinite(flat))          # only these are sorted: a few per berry
+    for f in cand[np.argsort(flat[cand], kind="stable")]:
+        a, b = divmod(int(f), dj.size)
         if pair_of[yi[a]] < 0 and claimed_by[dj[b]] < 0:
             pair_of[yi[a]], claimed_by[dj[b]] = dj[b], yi[a]
 
