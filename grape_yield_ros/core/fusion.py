@@ -321,7 +321,6 @@ def _claim_in_image(uv_y: np.ndarray, uv_d: np.ndarray, z_d: np.ndarray, pair_of
     _pair_greedily(np.where(ok, rel, np.inf), yi, dj, pair_of, claimed_by)
 
 
-
 def _pair_greedily(cost: np.ndarray, yi: np.ndarray, dj: np.ndarray, pair_of: np.ndarray,
                    claimed_by: np.ndarray) -> None:
     """In place: the YOLO berries ``yi`` and depth berries ``dj`` paired by ascending ``cost``
