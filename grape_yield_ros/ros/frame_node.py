@@ -168,8 +168,8 @@ def dump_stacks_on_sigusr1() -> None:
 def freeze_startup_objects() -> None:
     """Collect, then take every object alive now (the imported modules, the compiled kernels, the
     nodes just built) out of the cyclic garbage collector's reach (``gc.freeze``). A full
-    collection otherwise walks them all, a pause of tens of milliseconds in the middle of a frame
-    every few seconds; after this it walks only what the frames made since."""
+    collection otherwise walks them all, a long pause wherever it falls in a frame; after this it
+    walks only what the frames made since."""
     import gc
 
     gc.collect()
