@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import functools
 import logging
 
 #: allocations at most this large come from the heap, not a fresh mapping (bytes): a 16-level
@@ -32,15 +33,13 @@ _M_TRIM_THRESHOLD = -1
 _M_MMAP_THRESHOLD = -3
 
 _log = logging.getLogger(__name__)
-_done: list[bool] = []
 
 
+@functools.cache
 def keep_frame_buffers() -> bool:
     """Set glibc's mmap and trim thresholds (module docstring), once per process.
 
     Returns whether they are set (False where the C library has no ``mallopt``)."""
-    if _done:
-        return _done[0]
     ok = False
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
@@ -52,5 +51,4 @@ def keep_frame_buffers() -> bool:
         mallopt.restype = ctypes.c_int
         ok = bool(mallopt(_M_MMAP_THRESHOLD, MMAP_THRESHOLD)) and bool(mallopt(_M_TRIM_THRESHOLD, TRIM_THRESHOLD))
     _log.debug("malloc thresholds %s", "set" if ok else "left as they are (no glibc mallopt)")
-    _done.append(ok)
     return ok

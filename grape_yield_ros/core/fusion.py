@@ -182,15 +182,13 @@ def _merge_close(centres: np.ndarray, score: np.ndarray, dist: float) -> np.ndar
     """Indices kept after merging points within ``dist`` of a better-scored kept one (greedy)."""
     from scipy.spatial import cKDTree
 
-    order = np.argsort(-score, kind="stable")
+    idx = np.flatnonzero(np.all(np.isfinite(centres), axis=1))
+    near = cKDTree(centres[idx]).query_ball_point(centres[idx], dist) if idx.size else []
+    nb = {int(i): idx[n] for i, n in zip(idx, near)}      # each point's neighbours within dist (itself too)
+    none = np.zeros(0, np.int64)
     kept = np.zeros(len(centres), bool)
-    finite = np.all(np.isfinite(centres), axis=1)
-    near = cKDTree(centres[finite]).query_ball_point(centres[finite], dist) if finite.any() else []
-    idx = np.flatnonzero(finite)
-    nb = dict(zip(idx.tolist(), ([int(idx[k]) for k in n] for n in near)))
-    for i in order:
-        i = int(i)
-        if not any(kept[j] for j in nb.get(i, ())):
+    for i in np.argsort(-score, kind="stable"):
+        if not kept[nb.get(int(i), none)].any():
             kept[i] = True
     return np.flatnonzero(kept)
 

@@ -197,11 +197,11 @@ class Pipeline:
         else:
             if smoothed_m is None:
                 smoothed_m = smooth_depth(depth_m, self.params.peaks.smooth_px)
-            berries, _ = snapped_yolo_berries(det, depth_m, smoothed_m, self.registration(frame.calibration), R,
-                                              self.params.snapping)
+            reg = self.registration(frame.calibration)
+            berries, _ = snapped_yolo_berries(det, depth_m, smoothed_m, reg, R, self.params.snapping)
             berries = merge_converged(berries, R, self.params.fusion)
             if self.detector == "fused":
-                cam_c = self.registration(frame.calibration).calib.color
+                cam_c = reg.calib.color
                 berries = fuse(berries, depth_berries, R, self.params.fusion, 0.5 * (cam_c.fx + cam_c.fy))
         fp = self.params.fusion
         back = background_bunches(berries.centres_m, fp.bunch_link_radii * R, fp.background_behind_m)
