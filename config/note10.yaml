@@ -85,6 +85,7 @@
       max_detections: 3000
       provider: auto
       threads: 0
+      precision: auto
       tile_overlap: 0.25
       max_upscale: 2.0
       near_depth_percentile: 5.0

@@ -25,6 +25,7 @@ COMMANDS = (
     "train_autoencoder",
     "make_dataset",
     "train_yolo",
+    "quantize_yolo",
     "bench",
     "params",
     "evaluate",

@@ -208,3 +208,12 @@ def test_negatives_are_backgrounds_alone_with_empty_labels(tmp_path):
     assert DatasetOptions().negatives == 0.0
     with pytest.raises(ParameterError, match="negatives"):
         DatasetOptions(negatives=1.5)
+
+
+def test_yolo_training_options_refuse_out_of_range_colour_augmentation():
+    from grape_yield_ros.train.yolo import YoloTrainOptions    # no torch needed to build the options
+
+    assert YoloTrainOptions(hsv_h=0.5, bgr=1.0).hsv_h == 0.5
+    for bad in ({"hsv_h": 0.6}, {"hsv_s": -0.1}, {"hsv_v": 1.5}, {"bgr": 2.0}):
+        with pytest.raises(ParameterError, match=next(iter(bad))):
+            YoloTrainOptions(**bad)

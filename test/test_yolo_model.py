@@ -17,8 +17,9 @@ import pytest
 from grape_yield_ros.bag.reader import FrameReader
 from grape_yield_ros.cli import main
 from grape_yield_ros.core.params import YoloParams
-from grape_yield_ros.core.yolo import SHIPPED_MODEL, YoloDetector
+from grape_yield_ros.core.yolo import SHIPPED_INT8_MODEL, SHIPPED_MODEL, YoloDetector
 from grape_yield_ros.evaluate import evaluate, match_frame
+from grape_yield_ros.evaluate_boxes import iou_matrix
 
 BAGS = Path(__file__).resolve().parent.parent / "bags"
 
@@ -39,6 +40,29 @@ def test_shipped_model_and_its_metadata(detector):
     # from the architecture yaml, or fine-tuned from a checkpoint this project made: never downloaded weights
     assert training["options"]["model"].endswith(("yolo11n.yaml", "yolo_berries.pt")) and training["epochs_done"] >= 1
     assert 10 < detector.berry_px < 60
+
+
+def test_the_int8_copy_runs_on_the_cpu_and_finds_the_float_models_berries(detector):
+    flt = YoloDetector(YoloParams(precision="float"))
+    assert detector.path == SHIPPED_INT8_MODEL and flt.path == SHIPPED_MODEL
+    assert YoloDetector(YoloParams(provider="cpu", precision="auto")).path == SHIPPED_INT8_MODEL
+    assert detector._shipped("CUDAExecutionProvider") == SHIPPED_MODEL        # a GPU keeps the float one
+    own = YoloDetector(YoloParams(model_path=str(SHIPPED_MODEL), precision="int8"))
+    assert own.path == SHIPPED_MODEL                                        # a model of one's own: as it is
+    assert SHIPPED_INT8_MODEL.stat().st_size < SHIPPED_MODEL.stat().st_size / 2
+    q = json.loads(detector.metadata["grape_yield.quantization"])
+    assert q["calibration_images"] >= 16 and "first 2 modules" in q["float_nodes"]
+    for k in ("grape_yield.names", "grape_yield.berry_px", "grape_yield.dataset_hash", "grape_yield.training"):
+        assert detector.metadata[k] == flt.metadata[k]
+    matched = total = 0
+    for frame in FrameReader(BAGS / "note10_lab.mcap"):
+        img = frame.color_image(4)
+        a, b = (d.detect_pyramid(img).of_class("berry") for d in (detector, flt))
+        assert abs(len(a) - len(b)) <= max(2, 0.1 * len(b))
+        iou = iou_matrix(b.xyxy, a.xyxy)
+        matched += int(np.sum(iou.max(axis=1) >= 0.7)) if len(a) else 0
+        total += len(b)
+    assert total > 50 and matched >= 0.9 * total
 
 
 def test_berries_on_the_sample_lab_frames(detector):
@@ -65,7 +89,7 @@ def test_process_detector_yolo_on_the_field_sample(tmp_path):
     r = evaluate(out, BAGS / "note10_field.truth.json")
     assert r["precision"] >= 0.85 and r["recall"] >= 0.5
     summary = json.loads((out / "summary.json").read_text())
-    assert summary["config"]["yolo_model"].endswith("yolo_berries.onnx")
+    assert summary["config"]["yolo_model"].endswith("yolo_berries_int8.onnx")     # the CPU's default copy
 
 
 def test_detect_command_tiles_a_12mp_photo_and_draws_overlays(tmp_path):

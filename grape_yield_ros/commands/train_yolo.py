@@ -21,6 +21,11 @@ def add_arguments(p):
     p.add_argument("--close-mosaic", type=int, default=10, metavar="N", help="last N epochs without mosaic")
     p.add_argument("--cache", action="store_true", help="keep the decoded training images in memory")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--hsv-h", type=float, default=0.015,
+                   help="hue shift, a fraction of the hue circle (0.5: any hue; ultralytics' default 0.015)")
+    p.add_argument("--hsv-s", type=float, default=0.7, help="saturation gain (ultralytics' default)")
+    p.add_argument("--hsv-v", type=float, default=0.4, help="value gain (ultralytics' default)")
+    p.add_argument("--bgr", type=float, default=0.0, help="chance of swapping the colour channels")
     p.add_argument("--checkpoint", metavar="PT", help="also keep the best torch checkpoint here")
 
 
@@ -43,7 +48,8 @@ def run(args) -> int:
     opts = YoloTrainOptions(model=args.model, epochs=args.epochs, batch=args.batch, imgsz=args.imgsz,
                             hours=args.hours, workers=args.workers, device=args.device, seed=args.seed,
                             fraction=args.fraction, close_mosaic=args.close_mosaic,
-                            cache=args.cache)
+                            cache=args.cache, hsv_h=args.hsv_h, hsv_s=args.hsv_s, hsv_v=args.hsv_v,
+                            bgr=args.bgr)
     command = " ".join(shlex.quote(a) for a in ["grape-yield", *sys.argv[1:]]) if len(sys.argv) > 1 else ""
     train_yolo(args.data, args.output, opts, command=command, checkpoint=args.checkpoint)
     return 0

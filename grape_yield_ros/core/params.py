@@ -371,6 +371,10 @@ class YoloParams(StageParams):
     provider: str = param("auto", "onnxruntime execution provider: auto (CUDA where this onnxruntime has it, else "
                                   "CPU), cpu or cuda", choices=("auto", "cpu", "cuda"))
     threads: int = param(0, "onnxruntime intra-op threads; 0 = its default (one per core)", lo=0, hi=256)
+    precision: str = param("auto", "the shipped model's copy to run: int8 (yolo_berries_int8.onnx, made by "
+                                   "quantize-yolo from the float one), float, or auto (int8 on the CPU provider, float "
+                                   "on CUDA); a model_path of your own runs as it is",
+                           choices=("auto", "int8", "float"))
     tile_overlap: float = param(0.25, "overlap of neighbouring tiles, as a fraction of the tile (the model's input "
                                       "size); more than the largest berry at that scale", lo=0.0, hi=0.9)
     max_upscale: float = param(2.0, "the finest image scale looked at: small berries (a far Kinect frame) are "

@@ -32,6 +32,8 @@ log = logging.getLogger("grape_yield_ros.yolo")
 
 #: The model shipped with the package (trained by train-yolo on simulator lab bags).
 SHIPPED_MODEL = Path(__file__).resolve().parent.parent / "models" / "yolo_berries.onnx"
+#: its int8 copy for the CPU (``grape-yield quantize-yolo``), the default there (``yolo.precision``)
+SHIPPED_INT8_MODEL = SHIPPED_MODEL.with_name("yolo_berries_int8.onnx")
 
 
 @dataclass
@@ -123,12 +125,6 @@ class YoloDetector:
         import onnxruntime as ort
 
         self.params = params or YoloParams()
-        path = Path(self.params.model_path) if self.params.model_path else SHIPPED_MODEL
-        if not path.is_file():
-            raise ModelError(f"YOLO model {path} does not exist" +
-                             ("" if self.params.model_path else " (the package ships none; train one with "
-                                                                "`grape-yield train-yolo` and set yolo.model_path)"))
-        self.path = path
         opts = ort.SessionOptions()
         if self.params.threads:
             opts.intra_op_num_threads = int(self.params.threads)
@@ -139,6 +135,12 @@ class YoloDetector:
         providers = want[self.params.provider]
         if self.params.provider == "cuda" and "CUDAExecutionProvider" not in available:
             raise ModelError(f"yolo.provider is 'cuda' but this onnxruntime offers only {available}")
+        path = Path(self.params.model_path) if self.params.model_path else self._shipped(providers[0])
+        if not path.is_file():
+            raise ModelError(f"YOLO model {path} does not exist" +
+                             ("" if self.params.model_path else " (the package ships none; train one with "
+                                                                "`grape-yield train-yolo` and set yolo.model_path)"))
+        self.path = path
         try:
             self.session = ort.InferenceSession(str(path), sess_options=opts, providers=providers)
         except Exception as exc:  # onnxruntime raises its own types for a bad file
@@ -162,6 +164,14 @@ class YoloDetector:
         px = json.loads(meta.get("grape_yield.berry_px", "{}") or "{}")
         #: the berry box side the model learnt, in its input pixels (median of its training labels)
         self.berry_px = float(px.get("median", 32.0))
+
+    def _shipped(self, provider: str) -> Path:
+        """The shipped model's copy that ``yolo.precision`` asks for on ``provider``: int8 on a CPU;
+        onnxruntime's CUDA provider has no int8 kernels for a QDQ model, so a GPU runs the float one."""
+        precision = self.params.precision
+        if precision == "auto":
+            precision = "float" if provider == "CUDAExecutionProvider" else "int8"
+        return SHIPPED_INT8_MODEL if precision == "int8" else SHIPPED_MODEL
 
     @staticmethod
     def _names(meta: dict) -> tuple[str, ...]:

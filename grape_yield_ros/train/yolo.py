@@ -45,6 +45,12 @@ class YoloTrainOptions:
     fraction: float = 1.0         # of the training images to use
     close_mosaic: int = 10        # last epochs without mosaic augmentation (ultralytics' default)
     cache: bool = False           # keep the decoded training images in memory
+    # colour augmentation (ultralytics' names and defaults): the hue shift as a fraction of the
+    # hue circle (0.5: any hue), the saturation and value gains, the chance of a BGR channel swap
+    hsv_h: float = 0.015
+    hsv_s: float = 0.7
+    hsv_v: float = 0.4
+    bgr: float = 0.0
 
     def __post_init__(self):
         if self.epochs < 1:
@@ -57,6 +63,9 @@ class YoloTrainOptions:
             raise ParameterError("hours", self.hours, "a float >= 0")
         if not (0 < self.fraction <= 1):
             raise ParameterError("fraction", self.fraction, "a float in (0, 1]")
+        for name, top in (("hsv_h", 0.5), ("hsv_s", 1.0), ("hsv_v", 1.0), ("bgr", 1.0)):
+            if not (0 <= getattr(self, name) <= top):
+                raise ParameterError(name, getattr(self, name), f"a float in [0, {top}]")
 
 
 # --------------------------------------------------------------------------- no network
@@ -270,6 +279,7 @@ def train_yolo(data_dir, output, options: YoloTrainOptions = YoloTrainOptions(),
                         device=options.device, workers=options.workers, seed=options.seed,
                         time=options.hours or None, patience=options.patience, fraction=options.fraction,
                         close_mosaic=options.close_mosaic, cache="ram" if options.cache else False,
+                        hsv_h=options.hsv_h, hsv_s=options.hsv_s, hsv_v=options.hsv_v, bgr=options.bgr,
                         # from a yaml: from scratch; from one of our checkpoints: its weights
                         pretrained=not str(options.model).endswith((".yaml", ".yml")), amp=False, plots=False,
                         project=str(work / "runs"), name="train", exist_ok=True, verbose=False)
