@@ -253,3 +253,15 @@ def test_ir_scattered_inside_the_berries_still_gives_every_fully_visible_dome(sh
     assert len(dm) == 12
     uv = np.array([(F * c[0] / c[2] + CX, F * c[1] / c[2] + CY) for c in cs])
     assert np.all(np.linalg.norm(dm.uv[:, None] - uv[None], axis=2).min(axis=1) < 0.5 * r_px)
+
+
+def test_frame_noise_values_are_immerkaers_where_all_taps_are_valid():
+    from grape_yield_ros.core.convexity import immerkaer
+    from grape_yield_ros.core.ir_domes import _immerkaer_full
+
+    rng = np.random.default_rng(1)
+    for shape in ((48, 64), (3, 3), (2, 5), (10, 1)):
+        a = rng.normal(size=shape).astype(np.float32)
+        a[rng.random(shape) < 0.2] = np.nan
+        r, full = immerkaer(a)
+        assert np.array_equal(_immerkaer_full(a), r[full])

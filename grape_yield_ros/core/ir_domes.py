@@ -51,7 +51,7 @@ import cv2
 import numpy as np
 from numba import njit
 
-from .convexity import IMMERKAER_Q1, immerkaer, worker_pool
+from .convexity import IMMERKAER_Q1, worker_pool
 from .registration import backproject, project
 from .types import CameraModel
 
@@ -113,10 +113,11 @@ def _nan_blur(vw: np.ndarray, sigma: float) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def _prepare(depth, ir, rx, ry, pinhole, fx, fy, cx, cy, radius_m, vw, d, r_px):
+def _prepare(depth, ir, rx, ry, pinhole, fx, fy, cx, cy, radius_m, vw, d, r_px, irv, gain):
     """One pass: vw = (IR * range^2, 1) on valid pixels (0 elsewhere), d = depth (NaN where not
-    valid), r_px = expected radius in px of a berry of radius_m (0 where not valid); returns the
-    largest r_px (0: no valid pixel)."""
+    valid), r_px = expected radius in px of a berry of radius_m (0 where not valid), irv = IR
+    (NaN where not valid), gain = vw / IR (range^2: IR's units to vw's; 0 where not valid);
+    returns the largest r_px (0: no valid pixel)."""
     H, W = depth.shape
     f = 0.5 * (fx + fy)
     rmax = 0.0
@@ -129,6 +130,8 @@ def _prepare(depth, ir, rx, ry, pinhole, fx, fy, cx, cy, radius_m, vw, d, r_px):
                 vw[y, x, 1] = 0.0
                 d[y, x] = np.nan
                 r_px[y, x] = 0.0
+                irv[y, x] = np.nan
+                gain[y, x] = 0.0
                 continue
             if pinhole:
                 nx, ny = (x - cx) / fx, (y - cy) / fy
@@ -136,6 +139,8 @@ def _prepare(depth, ir, rx, ry, pinhole, fx, fy, cx, cy, radius_m, vw, d, r_px):
                 nx, ny = rx[y, x], ry[y, x]
             vw[y, x, 0] = amp * z * z * (1.0 + nx * nx + ny * ny)
             vw[y, x, 1] = 1.0
+            irv[y, x] = amp
+            gain[y, x] = vw[y, x, 0] / amp
             d[y, x] = z
             r = radius_m * f / z
             r_px[y, x] = r
@@ -514,12 +519,31 @@ class DomeCandidates:
         return int(sum(len(xs) for _, xs, _, _, _ in self.scales))
 
 
+@njit(cache=True, nogil=True)
+def _immerkaer_full(d):
+    """The values of :func:`.convexity.immerkaer` (taps 1 px apart) where all nine taps are valid,
+    in row-major order, as ``r[full]`` of its map and mask, without the map."""
+    H, W = d.shape
+    t = np.full((H, W), np.nan, np.float32)
+    for y in range(H):
+        for x in range(1, W - 1):
+            t[y, x] = d[y, x - 1] - np.float32(2.0) * d[y, x] + d[y, x + 1]
+    out = np.empty(max(H - 2, 0) * max(W - 2, 0), np.float32)
+    n = 0
+    for y in range(1, H - 1):
+        for x in range(1, W - 1):
+            r = abs(t[y - 1, x] - np.float32(2.0) * t[y, x] + t[y + 1, x])
+            if r == r:
+                out[n] = r
+                n += 1
+    return out[:n]
+
+
 def _frame_noise(img: np.ndarray) -> float:
     """Robust white-noise std of an image (NaN = invalid): the lower quartile of |Immerkaer's
     operator| over the pixels whose 3x3 is all valid, as :func:`.convexity.block_noise` takes it
     per block. 0 where fewer than 9 such pixels."""
-    r, full = immerkaer(img)
-    v = r[full]
+    v = _immerkaer_full(np.ascontiguousarray(img, np.float32))
     if v.size < 9:
         return 0.0
     # np.percentile(v, 25) (linear interpolation) from one partition instead of its two
@@ -550,19 +574,20 @@ def find_candidates(depth_m: np.ndarray, ir: np.ndarray, cam: CameraModel, radiu
     vw = np.empty((H, W, 2), np.float32)
     d = np.empty((H, W), np.float32)
     r_px = np.empty((H, W), np.float32)
+    irv = np.empty((H, W), np.float32)
+    gain = np.empty((H, W), np.float32)
     pinhole = rays is None
     rx = np.zeros((1, 1), np.float32) if pinhole else np.ascontiguousarray(rays[0], dtype=np.float32)
     ry = np.zeros((1, 1), np.float32) if pinhole else np.ascontiguousarray(rays[1], dtype=np.float32)
     rmax = _prepare(depth_m, np.ascontiguousarray(ir), rx, ry, pinhole, float(cam.fx), float(cam.fy),
-                    float(cam.cx), float(cam.cy), float(radius_m), vw, d, r_px) if H * W else 0.0
+                    float(cam.cx), float(cam.cy), float(radius_m), vw, d, r_px, irv, gain) if H * W else 0.0
     out = DomeCandidates(vw[..., 0], d, np.zeros((H, W), np.float32), [], float(radius_m))
     if not rmax > 0:
         return out
     # the IR noise, for the domes' contrast test: one figure for the frame (a bunch's shading, which
     # the local estimates take for noise, covers little of it), turned into a's units per pixel
-    irf, valid = ir.astype(np.float32), vw[..., 1] > 0
-    out.noise = _frame_noise(np.where(valid, irf, np.float32(np.nan))) \
-        * np.where(valid, vw[..., 0] / np.maximum(irf, 1e-6), 0).astype(np.float32)
+    gain *= np.float32(_frame_noise(irv))
+    out.noise = gain
     # the radius bands of each dome radius, and each band's blurs once over all the radii that use it
     per_ratio = []
     union: dict = {}
