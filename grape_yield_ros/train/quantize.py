@@ -133,8 +133,11 @@ def quantize_yolo(model, images, output, max_images: int = 48, float_stem: int =
             p = have.get(k) or qm.metadata_props.add()
             p.key, p.value = k, v
         tmp_out = output.with_name(f".{output.name}.tmp")
-        onnx.save(qm, str(tmp_out))
-        os.replace(tmp_out, output)
+        try:
+            onnx.save(qm, str(tmp_out))
+            os.replace(tmp_out, output)
+        finally:
+            tmp_out.unlink(missing_ok=True)
     log.info("wrote %s (%.1f MB): int8, calibrated on %d images; float: %s", output,
              output.stat().st_size / 1e6, len(files), info["float_nodes"])
     return info
