@@ -26,10 +26,10 @@ def run(args) -> int:
     if args.max_images < 1:
         log.error("--max-images must be >= 1, got %d", args.max_images)
         return 2
-    from ..train.quantize import quantize_yolo
-
     if args.float_stem < 0:
         log.error("--float-stem must be >= 0, got %d", args.float_stem)
         return 2
+    from ..train.quantize import quantize_yolo
+
     quantize_yolo(args.model, args.images, args.output, max_images=args.max_images, float_stem=args.float_stem)
     return 0

@@ -7,9 +7,9 @@ runtime does. Two parts stay float:
 - the detector head's decode (distribution focal loss, anchors, the concatenation of box
   coordinates in pixels with class scores in [0, 1]): one uint8 range over both would leave the
   scores a few levels;
-- the stem, the first ``float_stem`` modules (``/model.0/``, ``/model.1/``): they see the raw
-  pixels, and the faint edges of small berries (a far frame, enlarged) are a few grey levels, which
-  8 bits of activation range over a whole image do not keep.
+- the stem, the first ``float_stem`` modules (``/model.0/``, ``/model.1/``), which see the raw
+  pixels: quantised, they lose most of the small berries of a far frame (enlarged to the size the
+  model learnt), whose edges are a few grey levels.
 
 The head's two convolution branches (``cv2``: boxes, ``cv3``: classes) and the rest of the
 network are quantised.
