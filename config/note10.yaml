@@ -122,6 +122,7 @@
       keep_rays: 0.5
       fit_centre_min_px: 12.0
       min_rays: 8
+      shape: circle
       edge_outer_fraction: 0.5
       rescale_min_px: 12.0
       relative_floor: 0.05

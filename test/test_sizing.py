@@ -178,3 +178,25 @@ def test_depth_sphere_recovers_a_cap_and_sees_through_a_linear_rim_bias():
     # a flat wall is no sphere
     r, _ = depth_sphere_radii(X, np.full((480, 640), 0.25, np.float32), cam, SizingParams(), 0.007)
     assert np.isnan(r[0])
+
+
+def test_ellipse_shape_sizes_an_elongated_berry_by_its_volume():
+    import dataclasses
+
+    # a lit spheroid seen side on: semi-axes 36 x 24 px in the image (the unseen one 24 px):
+    # volume-equivalent radius (36 * 24^2)^(1/3) = 27.5 px, which the ellipse reads closer than the circle
+    yy, xx = np.mgrid[0:160, 0:160].astype(np.float64)
+    rho2 = ((xx - 80) / 36.0) ** 2 + ((yy - 80) / 24.0) ** 2
+    img = cv2.GaussianBlur(np.where(rho2 < 1, 60 + 160 * np.sqrt(np.clip(1 - rho2, 0, 1)), 40.0).astype(np.float32),
+                           (0, 0), 0.8)
+    at, prior = np.array([[80.0, 80.0]]), np.array([30.0])
+    circle = edge_radii(img, at, prior, SizingParams())[0][0]
+    ellipse = edge_radii(img, at, prior, dataclasses.replace(SizingParams(), shape="ellipse"))[0][0]
+    truth = (36 * 24 ** 2) ** (1 / 3)
+    assert ellipse == pytest.approx(truth, rel=0.03)
+    assert abs(ellipse - truth) < 0.5 * abs(circle - truth)
+    # a round berry: both read its radius
+    img = _shaded_berries(120, 120, [(60, 60, 25, 1.0)])
+    for shape in ("circle", "ellipse"):
+        r = edge_radii(img, np.array([[60.0, 60.0]]), np.array([27.0]), dataclasses.replace(SizingParams(), shape=shape))
+        assert r[0][0] == pytest.approx(25.0, rel=0.03)

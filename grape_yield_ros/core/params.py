@@ -469,6 +469,11 @@ class SizingParams(StageParams):
                                            "unknowns on a few-pixel circle are ill-posed: the detection's centre is "
                                            "kept)", lo=0.0, hi=1000.0, unit="px")
     min_rays: int = param(8, "a berry with fewer rays consistent with its circle has no colour size", lo=3, hi=360)
+    shape: str = param("circle", "colour: the silhouette's shape. circle; or ellipse (paper s.5.1's option): an "
+                                 "ellipse through the circle's edges, the berry a spheroid whose unseen axis is the "
+                                 "shorter seen one, its radius the volume-equivalent (a b^2)^(1/3) of the semi-axes "
+                                 "a >= b; where the centre is not fitted (small berries), the circle",
+                       choices=("circle", "ellipse"))
     edge_outer_fraction: float = param(0.5, "colour: a ray's edge is its outermost fall at least this fraction "
                                             "as steep as its steepest (a highlight's fall and the limb's shading "
                                             "lie inside the silhouette); 1: the steepest fall", lo=0.05, hi=1.0)

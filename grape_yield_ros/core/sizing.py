@@ -192,9 +192,28 @@ def edge_radii(grey: np.ndarray, uv: np.ndarray, r_px: np.ndarray, p: SizingPara
     if fit.any():
         rc[fit] = fr
         se[fit] = sig / np.sqrt(np.maximum(used[fit] - 3, 1))
+        if p.shape == "ellipse":
+            rc[fit] = _ellipse_radii(x[fit], y[fit], sel[fit], fr)
     # a circle whose centre left the berry, or whose radius left the search range, found another edge
     bad = (used < p.min_rays) | (np.hypot(cx, cy) > 0.5 * r_px) | (rc < p.search_lo * r_px) | (rc > p.search_hi * r_px)
     return np.where(bad, np.nan, rc), np.where(bad, np.nan, se), used
+
+
+def _ellipse_radii(x: np.ndarray, y: np.ndarray, sel: np.ndarray, circle: np.ndarray) -> np.ndarray:
+    """Volume-equivalent radii (a b^2)^(1/3) of ellipses (semi-axes a >= b) through each berry's
+    edge points ``x, y`` (N, rays) where ``sel``; the ``circle`` radius where fewer than six
+    points or the ellipse is not a berry's (axes more than 2 : 1, or off the circle by half)."""
+    out = np.asarray(circle, np.float64).copy()
+    for i in range(len(out)):
+        pts = np.column_stack([x[i, sel[i]], y[i, sel[i]]]).astype(np.float32)
+        if len(pts) < 6:
+            continue
+        (_, _), (d1, d2), _ = cv2.fitEllipse(pts)
+        a, b = 0.5 * max(d1, d2), 0.5 * min(d1, d2)
+        r = (a * b * b) ** (1.0 / 3.0) if b > 0 else np.nan
+        if np.isfinite(r) and a <= 2.0 * b and abs(r - out[i]) <= 0.5 * out[i]:
+            out[i] = r
+    return out
 
 
 def hough_radii(grey_u8: np.ndarray, uv: np.ndarray, r_px: np.ndarray, p: SizingParams) -> np.ndarray:
