@@ -217,3 +217,20 @@ def test_yolo_training_options_refuse_out_of_range_colour_augmentation():
     for bad in ({"hsv_h": 0.6}, {"hsv_s": -0.1}, {"hsv_v": 1.5}, {"bgr": 2.0}):
         with pytest.raises(ParameterError, match=next(iter(bad))):
             YoloTrainOptions(**bad)
+
+
+def test_labels_from_the_fused_detector(tmp_path):
+    """A second round of self-training: the labels of the fused detector (the shipped YOLO joined
+    to the depth) for the same frames, scored against the truth as the depth stage's are."""
+    bg = _background(tmp_path / "bg.png")
+    opts = dict(augment_copies=0, realism=0.0, min_coverage=0.0)
+    depth = make_dataset([LAB], [bg], tmp_path / "d", options=DatasetOptions(**opts))
+    fused = make_dataset([LAB], [bg], tmp_path / "f", options=DatasetOptions(labels="fused", **opts))
+    assert fused["options"]["labels"] == "fused" and depth["options"]["labels"] == "depth"
+    d, f = depth["pseudo_labels_vs_truth"], fused["pseudo_labels_vs_truth"]
+    assert f["precision"] >= 0.95 and f["recall"] >= 0.6
+    assert f["tp"] != d["tp"] or f["fp"] != d["fp"]              # the labels came from another detector
+    lines = sorted((tmp_path / "f" / "labels").rglob("*.txt"))
+    assert lines and all(ln.split()[0] in ("0", "1") for p in lines for ln in p.read_text().splitlines())
+    with pytest.raises(ParameterError, match="labels"):
+        DatasetOptions(labels="hand")

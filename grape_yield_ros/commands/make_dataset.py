@@ -32,6 +32,9 @@ def add_arguments(p):
                    help="also put these hand-labelled YOLO split directories (images/ + labels/, e.g. "
                         "../shared/data/iagi_table_grape_berries/train) into the training split; never one you "
                         "evaluate on")
+    p.add_argument("--labels", choices=("depth", "fused"), default="depth",
+                   help="berry labels from the depth stage (paper s.4.1), or from the fused detector (a YOLO "
+                        "model made before, yolo.model_path or the shipped one, joined to the depth)")
     p.add_argument("--seed", type=int, default=0)
 
 
@@ -48,7 +51,7 @@ def run(args) -> int:
     params = load_params_file(args.params_file) if args.params_file else PipelineParams.defaults()
     opts = DatasetOptions(max_depth_m=args.max_depth_m, image_width=args.image_width, augment_copies=args.augment,
                           bunch_margin_px=args.bunch_margin, realism=args.realism, min_coverage=args.min_coverage,
-                          negatives=args.negatives, seed=args.seed)
+                          negatives=args.negatives, labels=args.labels, seed=args.seed)
     progress = Progress(None, "frames", stream=sys.stderr)
     try:
         report = make_dataset(args.bags, args.backgrounds, args.out, params, opts, progress=progress,

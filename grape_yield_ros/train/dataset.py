@@ -66,6 +66,10 @@ class DatasetOptions:
     mask_dilate_px: int = 3           # grow the depth mask over the berry rims the confidence filter drops
     min_coverage: float = 0.6         # drop frames whose labels cover less than this x the median coverage
     negatives: float = 0.0            # probability per frame of one more image: a background alone, no labels
+    #: where the berry labels come from: ``depth`` (the depth stage, paper s.4.1) or ``fused`` (the
+    #: default detector: a YOLO model made before, each box joined to the depth, plus the depth berries
+    #: no box claims; a second round of self-training, still without a hand label)
+    labels: str = "depth"
     seed: int = 0
 
     def __post_init__(self):
@@ -83,6 +87,8 @@ class DatasetOptions:
             raise ParameterError("min_coverage", self.min_coverage, "float in [0, 1]")
         if not (0.0 <= self.negatives <= 1.0):
             raise ParameterError("negatives", self.negatives, "float in [0, 1]")
+        if self.labels not in ("depth", "fused"):
+            raise ParameterError("labels", self.labels, "depth or fused")
 
 
 # --------------------------------------------------------------------------- labels
@@ -106,6 +112,21 @@ def berry_boxes(frame: Frame, detector: DepthBerryDetector, reg: Registration, p
     ok = np.all(np.isfinite(uv), axis=1)
     boxes = np.column_stack([uv[ok] * scale, side[ok], side[ok]])
     return boxes, peaks
+
+
+def fused_boxes(frame: Frame, pipeline, reg: Registration, prior_radius_m: float, scale: float
+                ) -> tuple[np.ndarray, object]:
+    """As :func:`berry_boxes`, from the berries of ``pipeline`` (detector ``fused``): one square per
+    berry on its colour projection, side ``2 R f / z`` with ``z`` its centre's colour-frame depth."""
+    res = pipeline.process(frame)
+    b = res.berries
+    cam = reg.calib.color
+    f = 0.5 * (cam.fx + cam.fy)
+    zc = (np.asarray(b.centres_m, np.float64).reshape(-1, 3) @ reg.calib.R.T + reg.calib.T)[:, 2]
+    uv = np.asarray(b.uv_color, np.float64).reshape(-1, 2)
+    ok = np.all(np.isfinite(uv), axis=1) & np.isfinite(zc) & (zc > 0)
+    side = 2.0 * prior_radius_m * f / np.maximum(zc[ok], 1e-6) * scale
+    return np.column_stack([uv[ok] * scale, side, side]), res.peaks
 
 
 def bunch_box(boxes: np.ndarray, margin: float, width: int, height: int) -> np.ndarray | None:
@@ -368,6 +389,11 @@ def make_dataset(lab_bags, backgrounds, out_dir, params: PipelineParams | None =
         raise GrapeYieldError(f"{out_dir} exists and is not empty; give a new directory")
     params = (params or PipelineParams.defaults()).replace(**{"depth_filter.max_depth_m": options.max_depth_m})
     detector = DepthBerryDetector(params)
+    if options.labels == "fused":
+        from ..core.pipeline import Pipeline
+
+        # the labels need no size: every box takes the prior radius at its depth
+        fused = Pipeline(params.replace(**{"sizing.method": "prior"}), detector="fused", cloud=False)
     bags = [Path(b) for b in lab_bags]
     names = []
     for b in bags:
@@ -402,7 +428,10 @@ def make_dataset(lab_bags, backgrounds, out_dir, params: PipelineParams | None =
                 H, W = img.shape[:2]
                 scale = W / frame.calibration.color.width
                 reg = registrations.get(frame.calibration, params.registration)
-                boxes, peaks = berry_boxes(frame, detector, reg, R, scale, options.fallback_box_px)
+                if options.labels == "fused":
+                    boxes, peaks = fused_boxes(frame, fused, reg, R, scale)
+                else:
+                    boxes, peaks = berry_boxes(frame, detector, reg, R, scale, options.fallback_box_px)
                 bunch = bunch_box(boxes, options.bunch_margin_px, W, H)
                 lines = yolo_label_lines(boxes, bunch, W, H)
                 frame_truth = None
