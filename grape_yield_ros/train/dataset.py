@@ -4,7 +4,9 @@ No hand labels. For each colour/depth pair of a lab (turntable) bag:
 
 1. the depth is cut at ``max_depth_m`` (paper: 300 mm; the bunch hangs at 200 mm) and the
    depth stage (:class:`~grape_yield_ros.core.depth_berries.DepthBerryDetector`, whatever
-   ``peaks.method`` the params give) finds the berries;
+   ``peaks.method`` the params give) finds the berries; with ``labels`` ``fused``, the fused
+   detector does (a YOLO model made before, joined to the same depth: a second round of
+   self-training);
 2. each kept berry becomes a ``berry`` box centred on its colour-image projection, of side
    ``2 * prior radius * f / z`` (its depth turns the prior radius into pixels; the paper's
    fixed 50 px at 640x480 where the depth is unknown), and one ``bunch`` box holds them all
@@ -483,7 +485,7 @@ def make_dataset(lab_bags, backgrounds, out_dir, params: PipelineParams | None =
             if f["truth"]:
                 tp, fp, counted = tp + f["truth"][0], fp + f["truth"][1], counted + f["truth"][2]
         (tmp / "data.yaml").write_text(
-            "# written by grape-yield make-dataset (unsupervised: labels from depth berries)\n"
+            f"# written by grape-yield make-dataset (unsupervised: labels from the {options.labels} detector)\n"
             f"path: {out_dir.resolve()}\ntrain: images/train\nval: images/val\ntest: images/test\n"
             f"nc: {len(CLASS_NAMES)}\nnames:\n" + "".join(f"  {i}: {n}\n" for i, n in enumerate(CLASS_NAMES)))
         for split, k in negatives.items():
