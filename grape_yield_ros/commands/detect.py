@@ -5,8 +5,6 @@ resolution with overlap (:meth:`~grape_yield_ros.core.yolo.YoloDetector.detect_p
 NAME = "detect"
 HELP = "colour-only YOLO berry/bunch detection on photos: OUT/detections.csv (image,u,v,w,h,score,class)"
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
-
 
 def add_arguments(p):
     p.add_argument("images", nargs="+", metavar="IMAGE", help="image files, or folders of them (searched recursively)")
@@ -17,25 +15,6 @@ def add_arguments(p):
     p.add_argument("--single-scale", action="store_true",
                    help="one pass over the whole image at the model's input size (no tiles, no scales)")
     p.add_argument("--overlays", action="store_true", help="also write OUT/overlays/<image>.png with the boxes drawn")
-
-
-def _expand(paths):
-    from pathlib import Path
-
-    from ..errors import GrapeYieldError
-
-    out = []
-    for p in map(Path, paths):
-        if p.is_dir():
-            found = sorted(f for f in p.rglob("*") if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES)
-            if not found:
-                raise GrapeYieldError(f"{p}: no image ({', '.join(IMAGE_SUFFIXES)}) in this folder")
-            out += found
-        elif p.is_file():
-            out.append(p)
-        else:
-            raise GrapeYieldError(f"{p}: no such image or folder")
-    return out
 
 
 def draw_overlay(img, det):
@@ -64,6 +43,7 @@ def run(args) -> int:
 
     import cv2
 
+    from ..core.image import image_files
     from ..core.params import PipelineParams, load_params_file
     from ..core.yolo import YoloDetector
     from .progress import Progress
@@ -77,7 +57,7 @@ def run(args) -> int:
         changes["yolo.conf_threshold"] = args.conf
     if changes:
         params = params.replace(**changes)
-    files = _expand(args.images)
+    files = image_files(args.images)
     detector = YoloDetector(params.yolo)
     log.info("model %s (input %d, classes %s, learnt berry size %.0f px); %d images", detector.path,
              detector.imgsz, ", ".join(detector.names), detector.berry_px, len(files))

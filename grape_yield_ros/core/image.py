@@ -5,7 +5,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from ..errors import ConversionError
+from ..errors import ConversionError, GrapeYieldError
+
+#: the photo files ``detect`` and ``quantize-yolo`` take from a folder
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 
 _REDUCED_FLAGS = {
     1: cv2.IMREAD_COLOR,
@@ -80,3 +83,22 @@ def reduce_image(img: np.ndarray, reduction: int) -> np.ndarray:
         return img
     h, w = img.shape[:2]
     return cv2.resize(img, (-(-w // reduction), -(-h // reduction)), interpolation=cv2.INTER_AREA)
+
+
+def image_files(paths) -> list:
+    """The image files among ``paths``: a file as it is, a folder searched recursively for
+    :data:`IMAGE_SUFFIXES` (sorted). A folder with none, or a path that does not exist, is refused."""
+    from pathlib import Path
+
+    out = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            found = sorted(f for f in p.rglob("*") if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES)
+            if not found:
+                raise GrapeYieldError(f"{p}: no image ({', '.join(IMAGE_SUFFIXES)}) in this folder")
+            out += found
+        elif p.is_file():
+            out.append(p)
+        else:
+            raise GrapeYieldError(f"{p}: no such image or folder")
+    return out

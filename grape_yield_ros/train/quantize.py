@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import re
 import tempfile
 from pathlib import Path
@@ -31,26 +30,19 @@ from ..errors import GrapeYieldError
 
 log = logging.getLogger("grape_yield_ros.train.quantize")
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp")
-
-
 class QuantizeError(GrapeYieldError):
     """The model or the calibration images cannot be used for quantisation."""
 
 
 def calibration_images(paths, limit: int) -> list[Path]:
-    """Image files among ``paths`` (files, or folders searched recursively), sorted, at most
-    ``limit`` of them spread evenly over the list."""
-    found: list[Path] = []
-    for p in map(Path, paths):
-        if p.is_dir():
-            found += sorted(q for q in p.rglob("*") if q.suffix.lower() in IMAGE_SUFFIXES)
-        elif p.suffix.lower() in IMAGE_SUFFIXES and p.is_file():
-            found.append(p)
-        else:
-            raise QuantizeError(f"{p}: neither an image nor a folder of them")
-    if not found:
-        raise QuantizeError("no calibration image found in " + ", ".join(map(str, paths)))
+    """The image files among ``paths`` (:func:`..core.image.image_files`), at most ``limit`` of them
+    spread evenly over the list."""
+    from ..core.image import image_files
+
+    try:
+        found = image_files(paths)
+    except GrapeYieldError as exc:
+        raise QuantizeError(f"no calibration image: {exc}") from exc
     if len(found) > limit:
         step = len(found) / limit
         found = [found[int(i * step)] for i in range(limit)]
@@ -85,6 +77,7 @@ def quantize_yolo(model, images, output, max_images: int = 48, float_stem: int =
     from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
 
     from ..core.yolo import letterbox
+    from .yolo import write_onnx
 
     model, output = Path(model), Path(output)
     try:
@@ -106,6 +99,7 @@ def quantize_yolo(model, images, output, max_images: int = 48, float_stem: int =
     class Reader(CalibrationDataReader):
         def __init__(self):
             self.it = iter(files)
+            self.used = 0
 
         def get_next(self):
             for f in self.it:
@@ -113,6 +107,7 @@ def quantize_yolo(model, images, output, max_images: int = 48, float_stem: int =
                 if img is None:
                     log.warning("%s cannot be decoded; skipped", f)
                     continue
+                self.used += 1
                 lb, _, _ = letterbox(img, imgsz, stride if dynamic else 0)
                 return {input_name: cv2.dnn.blobFromImage(lb, 1.0 / 255.0, swapRB=True)}
             return None
@@ -121,23 +116,18 @@ def quantize_yolo(model, images, output, max_images: int = 48, float_stem: int =
             "calibration_images": len(files),
             "float_nodes": f"{prefix} decode ({len(decode)} nodes), the first {float_stem} modules ({len(stem)} nodes)",
             "source_model": model.name}
-    output.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="grape-quant-") as tmp:
         q = Path(tmp) / "q.onnx"
-        quantize_static(str(model), str(q), Reader(), quant_format=QuantFormat.QDQ,
-                        activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
-                        nodes_to_exclude=decode + stem)
-        qm = onnx.load(str(q))
-        have = {p.key: p for p in qm.metadata_props}
-        for k, v in {**meta, "grape_yield.quantization": json.dumps(info)}.items():
-            p = have.get(k) or qm.metadata_props.add()
-            p.key, p.value = k, v
-        tmp_out = output.with_name(f".{output.name}.tmp")
+        reader = Reader()
         try:
-            onnx.save(qm, str(tmp_out))
-            os.replace(tmp_out, output)
-        finally:
-            tmp_out.unlink(missing_ok=True)
+            quantize_static(str(model), str(q), reader, quant_format=QuantFormat.QDQ,
+                            activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8, per_channel=True,
+                            nodes_to_exclude=decode + stem)
+        except Exception as exc:  # onnxruntime's own types; with no image decoded, say that instead
+            if reader.used == 0:
+                raise QuantizeError(f"no calibration image: none of the {len(files)} given decodes") from exc
+            raise
+        write_onnx(onnx.load(str(q)), output, {**meta, "grape_yield.quantization": json.dumps(info)})
     log.info("wrote %s (%.1f MB): int8, calibrated on %d images; float: %s", output,
              output.stat().st_size / 1e6, len(files), info["float_nodes"])
     return info

@@ -257,6 +257,25 @@ def save_checkpoint(best: Path, dest: Path, work: Path, dataset: str) -> None:
     os.replace(tmp, dest)
 
 
+def write_onnx(model_proto, output: Path, meta: dict) -> None:
+    """Set the metadata ``meta`` (key -> str; a key already there gets the new value) on the ONNX
+    ``model_proto`` and save it to ``output``, atomically: nothing is left behind where it fails."""
+    import onnx
+
+    have = {p.key: p for p in model_proto.metadata_props}
+    for k, v in meta.items():
+        p = have.get(k) or model_proto.metadata_props.add()
+        p.key, p.value = k, v
+    output = Path(output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    tmp = output.with_name(f".{output.name}.tmp")
+    try:
+        onnx.save(model_proto, str(tmp))
+        os.replace(tmp, output)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
 def train_yolo(data_dir, output, options: YoloTrainOptions = YoloTrainOptions(), command: str = "",
                checkpoint=None) -> dict:
     """Train on the YOLO dataset ``data_dir`` and export ``output`` (.onnx), written atomically;
@@ -309,14 +328,7 @@ def train_yolo(data_dir, output, options: YoloTrainOptions = YoloTrainOptions(),
         m = onnx.load(str(onnx_path))
         for p in m.metadata_props:            # ultralytics' own (description, args) name the temp dir
             p.value = scrub_paths(p.value, work, str(data_dir))
-        have = {p.key: p for p in m.metadata_props}
-        for k, v in meta.items():
-            p = have.get(k) or m.metadata_props.add()
-            p.key, p.value = k, v
-        output.parent.mkdir(parents=True, exist_ok=True)
-        tmp = output.with_name(f".{output.name}.tmp")
-        onnx.save(m, str(tmp))
-        os.replace(tmp, output)
+        write_onnx(m, output, meta)
         log.info("wrote %s (%.1f MB) after %d epochs in %.0f s; val %s", output, output.stat().st_size / 1e6,
                  epochs_done, time.time() - t0, {k: round(v, 3) for k, v in metrics.items()})
         return meta
