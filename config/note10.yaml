@@ -63,6 +63,10 @@
       ir_search_radii: 0.6
       ir_min_radius_px: 4.0
       ir_small_radius: 0.7
+      saturation_voids: true
+      void_max_ratio: 0.8
+      void_min_fill: 0.35
+      void_confidence_quantile: 0.9
       merge_radii: 1.0
       max_peaks: 2000
     edges:

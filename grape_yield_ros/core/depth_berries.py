@@ -44,6 +44,7 @@ from .peaks import PersistencePeaks, significant_peaks
 from .registration import backproject, project
 from .sdf import edge_mask, edge_threshold_px, inside_distance
 from .types import Calibration, CameraModel, Frame
+from .voids import void_candidates
 
 
 @dataclass
@@ -68,7 +69,8 @@ class DepthPeaks:
       fitted sphere nearest the camera on the centre's ray, ``persistence_mm`` the region's
       depth range, ``edge_distance_px`` NaN) or ``"ir_dome"`` (a shaded dome of the IR image,
       :mod:`.ir_domes`: ``u, v`` its centre's pixel, ``points_d`` as for convexity,
-      ``persistence_mm`` and ``edge_distance_px`` NaN).
+      ``persistence_mm`` and ``edge_distance_px`` NaN) or ``"saturated"`` (a berry whose centre
+      reads no depth, :mod:`.voids`: ``u, v`` the void's centroid, the rest as for an IR dome).
     * ``points_d`` (N, 3) float64: the peak's 3D point in the depth optical frame (m).
     * ``uv_color`` (N, 2) float64: that point (convexity entries: the fitted sphere's centre) in
       full-resolution colour pixels (NaN if behind).
@@ -194,7 +196,7 @@ class DepthBerryDetector:
                 np.full(m, source, dtype="<U11"))
 
     def detect_depth(self, depth_m: np.ndarray, calibration: Calibration | None = None,
-                     ir: np.ndarray | None = None) -> DepthPeaks:
+                     ir: np.ndarray | None = None, confidence: np.ndarray | None = None) -> DepthPeaks:
         """Berry candidates of an already filtered depth map (H, W) float32 metres, NaN = invalid.
 
         ``peaks.method``: the paper's persistence peaks (on the ``peaks.smooth_px`` mean, edge
@@ -204,6 +206,8 @@ class DepthBerryDetector:
         turns the berry radius into pixels); without one only persistence peaks are found.
         ``ir``: the frame's active-IR image (same pixels), if any: with ``peaks.ir_domes`` the
         shaded domes of :mod:`.ir_domes` whose centre no berry found so far explains are added.
+        ``confidence``: the frame's confidence (or IR) map, if any: with ``peaks.saturation_voids``
+        the berries of :mod:`.voids` (saturated centres) that no berry so far explains are added.
         """
         calib = calibration or self.calibration
         depth_m = np.asarray(depth_m, dtype=np.float32)
@@ -257,6 +261,13 @@ class DepthBerryDetector:
                 find_candidates, depth_m, ir, cam, R, min_response=pp.ir_min_response,
                 min_radius_px=pp.ir_min_radius_px, rays=self._rays(cam),
                 radius_ratios=(1.0, pp.ir_small_radius) if pp.ir_small_radius > 0 else (1.0,))
+        voids = None
+        if use_cvx and pp.saturation_voids:
+            # the saturated voids need no other berry either: found meanwhile, merged below
+            voids = worker_pool("voids").submit(
+                void_candidates, depth_m, cam.fx, cam.fy, cam.cx, cam.cy, R, confidence=confidence,
+                rays=self._rays(cam), max_ratio=pp.void_max_ratio, min_fill=pp.void_min_fill,
+                confidence_quantile=pp.void_confidence_quantile)
         if use_cvx:
             cb = convex_berries(depth_m, cam.fx, cam.fy, cam.cx, cam.cy, R, sigma_radii=pp.convex_sigma_radii,
                                 jump_radii=pp.convex_jump_radii, jump_slope=pp.convex_jump_slope,
@@ -311,9 +322,18 @@ class DepthBerryDetector:
                     dm.centres_m, dm.uv[:, 0], dm.uv[:, 1], np.full(k, np.nan), np.full(k, "kept", dtype="<U8"),
                     "ir_dome", calib, R))]
             t_ir = time.perf_counter() - t_ir
+            t_v = time.perf_counter()
+            if voids is not None:
+                have = centres_from_surface_points(cols[7][cols[6] == "kept"], R)
+                sv = voids.result().merged(have, pp.merge_radii * R)
+                k = len(sv)
+                cols = [np.concatenate(c) for c in zip(cols, self._sphere_rows(
+                    sv.centres_m, np.rint(sv.uv[:, 0]), np.rint(sv.uv[:, 1]), np.full(k, np.nan),
+                    np.full(k, "kept", dtype="<U8"), "saturated", calib, R))]
+            t_v = time.perf_counter() - t_v
             u, v, dep, pers, edge_d, thr, reason, pts, uv, source = cols
         else:
-            t_ir = 0.0
+            t_ir = t_v = 0.0
         ok = np.flatnonzero(reason == "kept")
         if ok.size > pp.max_peaks:       # strongest first already
             reason[ok[pp.max_peaks:]] = "cap"
@@ -333,8 +353,8 @@ class DepthBerryDetector:
         t4 = time.perf_counter()
         return DepthPeaks(u, v, dep, pers, edge_d, thr, ae_err, ae_thr, reason == "kept", reason, pts, uv,
                           depth_m, smooth,
-                          {"peaks": 1e3 * (t1 - t0), "sdf": 1e3 * (t2 - t1), "convexity": 1e3 * (t3 - t2 - t_ir),
-                           "ir_domes": 1e3 * t_ir,
+                          {"peaks": 1e3 * (t1 - t0), "sdf": 1e3 * (t2 - t1),
+                           "convexity": 1e3 * (t3 - t2 - t_ir - t_v), "ir_domes": 1e3 * t_ir, "voids": 1e3 * t_v,
                            "autoencoder": 1e3 * (t4 - t3)}, source, pp.smooth_px)
 
     def detect(self, frame: Frame) -> DepthPeaks:
@@ -342,7 +362,8 @@ class DepthBerryDetector:
         t0 = time.perf_counter()
         depth = filter_frame(frame, self.params.depth_filter)
         t1 = time.perf_counter()
-        out = self.detect_depth(depth, frame.calibration or self.calibration, ir=frame.ir)
+        conf = frame.confidence if frame.confidence is not None else frame.ir
+        out = self.detect_depth(depth, frame.calibration or self.calibration, ir=frame.ir, confidence=conf)
         out.timings_ms = {"filter": 1e3 * (t1 - t0), **out.timings_ms}
         return out
 

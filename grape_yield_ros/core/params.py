@@ -313,6 +313,17 @@ class PeakParams(StageParams):
     ir_small_radius: float = param(0.7, "IR domes: after the domes of the prior radius, domes of this fraction of it "
                                         "(small berries, and the visible part of half-hidden ones); 0 = none",
                                    lo=0.0, hi=1.0)
+    saturation_voids: bool = param(True, "also find berries whose centre reads no depth (core/voids.py): a near "
+                                         "berry's centre returns more light than the sensor measures, leaving a "
+                                         "void ringed by its shoulders; a prior-radius sphere fitted to the ring "
+                                         "('convexity' and 'both' only)")
+    void_max_ratio: float = param(0.8, "saturated voids: largest robust residual sum of the sphere fit over that of a "
+                                       "plane on the same ring pixels", lo=0.0, hi=10.0)
+    void_min_fill: float = param(0.35, "saturated voids: smallest fraction of the berry's disk outside the void "
+                                      "that its surface fills", lo=0.0, hi=1.0)
+    void_confidence_quantile: float = param(0.9, "saturated voids: the void's boundary must be at least this "
+                                                  "quantile of the frame's valid confidence (a void for want of "
+                                                  "signal is ringed by weak returns)", lo=0.0, hi=1.0)
     merge_radii: float = param(1.0, "candidates whose sphere centres are closer than this many prior radii are one "
                                     "berry", lo=0.0, hi=5.0)
     max_peaks: int = param(2000, "keep at most this many peaks (the most persistent) after the edge filter, which "
