@@ -11,6 +11,7 @@ from grape_yield_ros.core.depth_berries import DepthBerryDetector
 from grape_yield_ros.core.ir_domes import ir_domes, new_berries
 from grape_yield_ros.core.params import PipelineParams
 from grape_yield_ros.core.types import Calibration, CameraModel
+from raycast import cast
 
 H, W, F = 288, 320, 505.0
 CX, CY = W / 2, H / 2
@@ -22,22 +23,7 @@ def render(spheres, leaf_z=0.9, leaf_albedo=0.5, speckle=0.0, depth_noise=0.002,
     """(depth m float32, IR uint16) of spheres [(centre, radius, albedo)] before a leaf plane;
     Gaussian depth noise (m) and IR noise (counts; a berry's dome peaks at about 500)."""
     rng = np.random.default_rng(seed)
-    vv, uu = np.mgrid[0:H, 0:W].astype(np.float64)
-    d = np.stack([(uu - CX) / F, (vv - CY) / F, np.ones((H, W))], axis=-1)
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    t = leaf_z / d[..., 2]                                   # range along the unit ray
-    cos = d[..., 2].copy()
-    alb = leaf_albedo * (1 + speckle * rng.standard_normal((H, W)))
-    for c, r, a in spheres:
-        c = np.asarray(c, float)
-        b = d @ c
-        disc = b ** 2 - (c @ c - r ** 2)
-        ts = np.where(disc > 0, b - np.sqrt(np.maximum(disc, 0)), np.inf)
-        hit = ts < t
-        n = (d * np.where(hit, ts, 0)[..., None] - c) / r
-        t = np.where(hit, ts, t)
-        cos = np.where(hit, -np.sum(n * d, axis=-1), cos)
-        alb = np.where(hit, a, alb)
+    t, cos, alb, d = cast(spheres, H, W, F, CX, CY, leaf_z, leaf_albedo * (1 + speckle * rng.standard_normal((H, W))))
     z = t * d[..., 2] + rng.normal(0, depth_noise, (H, W))
     ir = np.clip(alb * np.clip(cos, 0, 1) / (t / 0.3) ** 2 * 3000 + rng.normal(0, ir_noise, (H, W)), 0, 65535)
     return z.astype(np.float32), ir.astype(np.uint16)

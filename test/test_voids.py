@@ -13,6 +13,7 @@ from grape_yield_ros.core.depth_berries import DepthBerryDetector
 from grape_yield_ros.core.params import PipelineParams
 from grape_yield_ros.core.types import Calibration, CameraModel
 from grape_yield_ros.core.voids import SaturatedBerries, saturated_berries, void_candidates
+from raycast import cast
 
 H, W, F = 288, 320, 505.0
 CX, CY = W / 2, H / 2
@@ -26,24 +27,11 @@ def render(spheres, plane_z=0.45, plane_albedo=0.5, hole=None, noise_m=0.0005, s
     """(depth m float32, return float32) of spheres [(centre, radius, albedo)] before a plane;
     ``hole``: (u, v, radius px) of a disk of the plane that returns nothing (a hole in a leaf)."""
     rng = np.random.default_rng(seed)
-    vv, uu = np.mgrid[0:H, 0:W].astype(np.float64)
-    d = np.stack([(uu - CX) / F, (vv - CY) / F, np.ones((H, W))], axis=-1)
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    t = plane_z / d[..., 2]
-    cos = d[..., 2].copy()
     alb = np.full((H, W), plane_albedo)
     if hole is not None:
+        vv, uu = np.mgrid[0:H, 0:W]
         alb[(uu - hole[0]) ** 2 + (vv - hole[1]) ** 2 <= hole[2] ** 2] = 0.0
-    for c, r, a in spheres:
-        c = np.asarray(c, float)
-        b = d @ c
-        disc = b ** 2 - (c @ c - r ** 2)
-        ts = np.where(disc > 0, b - np.sqrt(np.maximum(disc, 0)), np.inf)
-        hit = ts < t
-        n = (d * np.where(hit, ts, 0)[..., None] - c) / r
-        t = np.where(hit, ts, t)
-        cos = np.where(hit, -np.sum(n * d, axis=-1), cos)
-        alb = np.where(hit, a, alb)
+    t, cos, alb, d = cast(spheres, H, W, F, CX, CY, plane_z, alb)
     z = t * d[..., 2] + rng.normal(0, noise_m, (H, W))
     amp = alb * np.clip(cos, 0, 1) / (t / 0.3) ** 2
     z[amp <= 0] = np.nan
@@ -64,9 +52,9 @@ def scene(**kw):
     return saturate(z, amp, 0.6 * 0.7 / (0.2 / 0.3) ** 2)
 
 
-def found(centres, want=BERRIES, tol=0.3 * R):
-    dist = np.linalg.norm(np.asarray(centres).reshape(-1, 1, 3) - np.asarray(want)[None], axis=2)
-    return dist
+def found(centres, want=BERRIES):
+    """Distances (found, wanted) between centres."""
+    return np.linalg.norm(np.asarray(centres).reshape(-1, 1, 3) - np.asarray(want)[None], axis=2)
 
 
 def test_the_scene_saturates_each_berry_at_its_centre():
