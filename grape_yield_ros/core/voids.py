@@ -320,10 +320,11 @@ def _void_metrics(depth, conf, use_conf, lab, ids, stats, cent, rx, ry, pinhole,
 
 
 def void_candidates(depth_m: np.ndarray, fx: float, fy: float, cx: float, cy: float, radius_m: float, *,
-                    confidence: np.ndarray | None = None, rays: np.ndarray | None = None, min_boundary_valid: float = 0.7,
-                      confidence_quantile: float = 0.9, min_hole_radii: float = 0.25, max_hole_radii: float = 1.0,
-                      ring_radii: float = 1.0, min_fill: float = 0.35, min_coverage: float = 0.75,
-                      max_ratio: float = 0.8, max_offset_radii: float = 0.4, min_points: int = 30) -> SaturatedBerries:
+                    confidence: np.ndarray | None = None, rays: np.ndarray | None = None,
+                    min_boundary_valid: float = 0.7, confidence_quantile: float = 0.9, min_hole_radii: float = 0.25,
+                    max_hole_radii: float = 1.0, ring_radii: float = 1.0, min_fill: float = 0.35,
+                    min_coverage: float = 0.75, max_ratio: float = 0.8, max_offset_radii: float = 0.4,
+                    min_points: int = 30) -> SaturatedBerries:
     """Berries about the voids of a filtered depth map (module docstring), strongest first (the
     sphere's lead over the plane), not yet merged (they need no other berry: callers may run this
     beside the other detectors, then :meth:`SaturatedBerries.merged`).
