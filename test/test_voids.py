@@ -164,3 +164,20 @@ def test_a_gap_between_touching_berries_that_shows_no_background_is_no_berry():
     zs, conf = saturate(z, amp, 0.6 * 0.7 / (0.2 / 0.3) ** 2)
     got = saturated_berries(zs, F, F, CX, CY, R, confidence=conf)
     assert len(got) == 4 and np.all(found(got.centres_m, [q[0] for q in quad]).min(axis=0) < 0.3 * R)
+
+
+def test_on_a_simulated_saturating_phone_the_voids_bring_back_the_near_berries(tmp_path):
+    # the simulator's ir_saturation variant (near berries' centres read no depth), seed 7 (neither a
+    # tuning nor a report seed of the robustness matrix), 2 field frames, the depth stage as process runs it
+    from grape_yield_ros.robustness import Job, run_job
+
+    off = tmp_path / "off.yaml"
+    off.write_text("/**:\n  ros__parameters:\n    peaks:\n      saturation_voids: false\n")
+    job = Job("ir_saturation", "note10", "field", 7, 2)
+    got = {k: run_job(job, str(tmp_path), p) for k, p in (("on", None), ("off", str(off)))}
+    tp = {k: sum(f["tp"] for f in g["frames"]) for k, g in got.items()}
+    fp = {k: sum(f["fp"] for f in g["frames"]) for k, g in got.items()}
+    counted = sum(f["counted"] for f in got["on"]["frames"])
+    assert counted > 40
+    assert tp["on"] >= tp["off"] + 0.1 * counted        # a tenth of the counted berries or more come back
+    assert fp["on"] <= fp["off"] + 1
