@@ -48,9 +48,9 @@ def run(args) -> int:
     rclpy.init()
     rec = None
     try:
+        ex = SingleThreadedExecutor()      # before the replayer (see ros.frame_node.spin_node)
         rep = Replayer(args.bag, rate=args.rate, start=args.start, loop=args.loop, clock=not args.no_clock,
                        period_s=args.period)
-        ex = SingleThreadedExecutor()
         ex.add_node(rep)
         if args.record:
             rec = Recorder(args.record)

@@ -200,7 +200,7 @@ def spin_node(factory, args=None) -> int:
     Exit status 0, or 2 when the node refused its configuration (a bad parameter value).
     """
     import rclpy
-    from rclpy.executors import ExternalShutdownException
+    from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
     from ..allocator import keep_frame_buffers
     from ..errors import GrapeYieldError
@@ -212,9 +212,12 @@ def spin_node(factory, args=None) -> int:
     rclpy.init(args=args)
     node = None
     try:
+        # the executor first: made after a Ctrl-C during the node's (or the collector's) start-up has
+        # shut the context down, it fails half-built, and its finaliser prints a traceback
+        ex = SingleThreadedExecutor()
         node = factory()
         freeze_startup_objects()
-        spin_until_shutdown(node)
+        spin_until_shutdown(node, executor=ex)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except GrapeYieldError:

@@ -89,11 +89,12 @@ def run_in_process(names: list[str], args: list[str], executor: str = "single", 
     rclpy.init(args=[sys.argv[0]] + args)
     nodes = []
     try:
+        # the executor before the nodes (see frame_node.spin_node: made after a Ctrl-C, it fails half-built)
+        ex = make_executor(executor)
         for n in names:
             nodes.append(node_class(n)())
         for factory in extra:
             nodes.append(factory())
-        ex = make_executor(executor)
         for node in nodes:
             ex.add_node(node)
         if ready is not None:
