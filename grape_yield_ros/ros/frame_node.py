@@ -180,18 +180,17 @@ def freeze_startup_objects() -> None:
 SHUTDOWN_POLL_S = 0.5
 
 
-def spin_until_shutdown(*nodes, executor=None) -> None:
-    """Spin ``nodes`` on ``executor`` (default: a single-threaded one) until the context is shut down
-    (Ctrl-C, SIGTERM). Each wait ends after at most ``SHUTDOWN_POLL_S``, so a stop request that lands
-    between two waits (rclpy's signal handler wakes only a wait in progress) still ends the spin."""
+def spin_until_shutdown(executor, *nodes) -> None:
+    """Spin ``nodes`` (added here) and whatever ``executor`` holds until the context is shut down
+    (Ctrl-C, SIGTERM). The caller makes the executor before its nodes (see :func:`spin_node`). Each
+    wait ends after at most ``SHUTDOWN_POLL_S``, so a stop request that lands between two waits
+    (rclpy's signal handler wakes only a wait in progress) still ends the spin."""
     import rclpy
-    from rclpy.executors import SingleThreadedExecutor
 
-    ex = executor if executor is not None else SingleThreadedExecutor()
     for node in nodes:
-        ex.add_node(node)
+        executor.add_node(node)
     while rclpy.ok():
-        ex.spin_once(timeout_sec=SHUTDOWN_POLL_S)
+        executor.spin_once(timeout_sec=SHUTDOWN_POLL_S)
 
 
 def spin_node(factory, args=None) -> int:
@@ -217,7 +216,7 @@ def spin_node(factory, args=None) -> int:
         ex = SingleThreadedExecutor()
         node = factory()
         freeze_startup_objects()
-        spin_until_shutdown(node, executor=ex)
+        spin_until_shutdown(ex, node)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except GrapeYieldError:

@@ -100,7 +100,7 @@ def run_in_process(names: list[str], args: list[str], executor: str = "single", 
         if ready is not None:
             ready(nodes)
         freeze_startup_objects()
-        spin_until_shutdown(executor=ex)
+        spin_until_shutdown(ex)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except GrapeYieldError:
